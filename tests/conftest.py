@@ -1,0 +1,53 @@
+"""Shared fixtures: tiny OGBench-format datasets made here (tests never download)."""
+
+from __future__ import annotations
+
+import os
+import warnings
+
+import numpy as np
+import pytest
+
+os.environ.setdefault('MUJOCO_GL', 'egl')
+os.environ.setdefault('XLA_FLAGS', '--xla_force_host_platform_device_count=1')
+warnings.filterwarnings('ignore', module='gymnasium')
+
+
+def write_random_dataset(path: str, env_id: str, episodes: int, steps: int, seed: int = 0) -> None:
+    """A few episodes of OGBench's env under smoothed random actions, saved in OGBench's file layout
+    (observations, actions, terminals, qpos, qvel[, button_states]; the last row of an episode is terminal)."""
+    import ogbench
+
+    env = ogbench.make_env_and_datasets(env_id, env_only=True)
+    rng = np.random.default_rng(seed)
+    cols = {k: [] for k in ('observations', 'actions', 'terminals', 'qpos', 'qvel', 'button_states')}
+    for ep in range(episodes):
+        ob, info = env.reset(seed=seed * 1000 + ep)
+        action = np.zeros(env.action_space.shape)
+        for t in range(steps):
+            action = np.clip(0.7 * action + 0.3 * rng.uniform(-1, 1, action.shape), -1, 1)
+            u = env.unwrapped
+            cols['observations'].append(ob)
+            cols['actions'].append(action)
+            cols['terminals'].append(float(t == steps - 1))
+            cols['qpos'].append(u._data.qpos.copy())
+            cols['qvel'].append(u._data.qvel.copy())
+            if hasattr(u, '_cur_button_states'):
+                cols['button_states'].append(u._cur_button_states.copy())
+            ob, *_ = env.step(action)
+    env.close()
+    out = {k: np.asarray(v) for k, v in cols.items() if v}
+    out['observations'] = out['observations'].astype(np.float32)
+    out['actions'] = out['actions'].astype(np.float32)
+    out['terminals'] = out['terminals'].astype(np.float32)
+    np.savez(path, **out)
+
+
+@pytest.fixture(scope='session')
+def cube_dataset_dir(tmp_path_factory):
+    """cube-single-play-v0 (train + val) with a handful of short random episodes."""
+    root = tmp_path_factory.mktemp('ogbench_data')
+    env_id = 'cube-single-play-singletask-task2-v0'
+    write_random_dataset(str(root / 'cube-single-play-v0.npz'), env_id, episodes=4, steps=40, seed=0)
+    write_random_dataset(str(root / 'cube-single-play-v0-val.npz'), env_id, episodes=1, steps=40, seed=1)
+    return str(root)

@@ -1,0 +1,56 @@
+"""Orbax checkpoints of the whole multi-member train state, with the run's config stored beside it."""
+
+from __future__ import annotations
+
+import os
+
+import jax
+import orbax.checkpoint as ocp
+
+
+class CheckpointError(RuntimeError):
+    pass
+
+
+class Checkpointer:
+    """One checkpoint per evaluation step under `run_dir/checkpoints/<step>/{state,run}`."""
+
+    def __init__(self, run_dir: str, create: bool = True):
+        self.directory = os.path.join(os.path.abspath(run_dir), 'checkpoints')
+        if not create and not os.path.isdir(self.directory):
+            raise CheckpointError(f'no checkpoints in {run_dir!r} (expected a folder {self.directory})')
+        self.manager = ocp.CheckpointManager(
+            self.directory,
+            options=ocp.CheckpointManagerOptions(create=create, max_to_keep=None, enable_async_checkpointing=False),
+            item_names=('state', 'run'),
+        )
+
+    def steps(self) -> list[int]:
+        return sorted(self.manager.all_steps())
+
+    def latest_step(self) -> int | None:
+        return self.manager.latest_step()
+
+    def save(self, step: int, states, run_meta: dict) -> None:
+        if step in self.manager.all_steps():
+            raise CheckpointError(f'checkpoint {step} already exists in {self.directory}; refusing to overwrite it')
+        self.manager.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(states), run=ocp.args.JsonSave(run_meta)))
+        self.manager.wait_until_finished()
+
+    def read_meta(self, step: int) -> dict:
+        return self.manager.restore(step, args=ocp.args.Composite(run=ocp.args.JsonRestore()))['run']
+
+    def restore(self, step: int, abstract_states):
+        """Restore into the structure/shapes of `abstract_states`; a mismatch is a clear CheckpointError."""
+        target = jax.tree.map(ocp.utils.to_shape_dtype_struct, abstract_states)
+        try:
+            restored = self.manager.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(target)))
+        except (ValueError, KeyError, TypeError) as e:
+            raise CheckpointError(
+                f'checkpoint {step} in {self.directory} does not match this configuration '
+                f'(network sizes, members or dimensions differ): {str(e)[:400]}'
+            ) from None
+        return restored['state']
+
+    def close(self) -> None:
+        self.manager.close()

@@ -1,0 +1,1 @@
+"""OGBench datasets: loading and relabelling (ogbench_data), offline regeneration with OGBench's oracles (generate)."""

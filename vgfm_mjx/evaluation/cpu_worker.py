@@ -1,0 +1,54 @@
+"""Worker process of the CPU reference backend: a shard of OGBench's own MuJoCo environments.
+
+Imports no JAX (workers are spawned and must start fast and stay single-threaded).
+"""
+
+from __future__ import annotations
+
+import os
+import warnings
+
+
+def make_ogbench_env(env_id: str):
+    """OGBench's singletask environment for a dataset-style id (TimeLimit wrapper included)."""
+    warnings.filterwarnings('ignore')
+    import ogbench
+
+    return ogbench.make_env_and_datasets(env_id, env_only=True)
+
+
+def worker_main(conn, env_ids: list[str]) -> None:
+    """Serve reset/step commands for `env_ids` over a pipe until 'close'."""
+    import numpy as np
+
+    os.environ.setdefault('MUJOCO_GL', 'egl')
+    try:
+        envs = [make_ogbench_env(e) for e in env_ids]
+        conn.send(('ready', [envs[0].spec.max_episode_steps] if envs else [0]))
+    except Exception as e:  # report construction errors to the parent instead of hanging it
+        conn.send(('error', f'{type(e).__name__}: {e}'))
+        return
+    while True:
+        cmd, payload = conn.recv()
+        if cmd == 'reset':
+            obs = [env.reset(seed=int(seed))[0] for env, seed in zip(envs, payload)]
+            conn.send(np.stack(obs).astype(np.float32))
+        elif cmd == 'step':
+            actions, active = payload
+            n = len(envs)
+            obs = np.zeros((n, envs[0].observation_space.shape[0]), np.float32) if n else None
+            done = np.zeros(n, bool)
+            success = np.zeros(n, bool)
+            for i, env in enumerate(envs):
+                if not active[i]:
+                    continue
+                ob, _, terminated, truncated, info = env.step(actions[i])
+                obs[i] = ob
+                done[i] = terminated or truncated
+                success[i] = bool(info['success'])
+            conn.send((obs, done, success))
+        elif cmd == 'close':
+            for env in envs:
+                env.close()
+            conn.close()
+            return

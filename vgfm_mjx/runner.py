@@ -1,0 +1,194 @@
+"""A training run on disk: run directory, resume, progress bar, logs, evaluation, checkpoints, summary."""
+
+from __future__ import annotations
+
+import os
+import sys
+
+import jax
+import numpy as np
+from tqdm.auto import tqdm
+
+from vgfm_mjx import logs
+from vgfm_mjx.checkpointing import Checkpointer
+from vgfm_mjx.evaluation import episode_seeds, evaluate, make_backend
+from vgfm_mjx.training import (
+    ConfigMismatchError,
+    DeviceData,
+    RunConfig,
+    TrainingDivergedError,
+    build_agent,
+    chunk_plan,
+    config_differences,
+    init_members,
+    make_train_chunk,
+    ogbench_score,
+    save_json_atomic,
+)
+
+
+class RunDirError(RuntimeError):
+    pass
+
+
+CONFIG_FILE = 'config.json'
+RESULTS_FILE = 'train_results.json'
+
+
+def check_run_dir(cfg: RunConfig, run_dir: str, resume: bool) -> int | None:
+    """Validate run_dir for a new or resumed run; returns the step to resume from (None for a new run)."""
+    has_run = os.path.exists(os.path.join(run_dir, CONFIG_FILE))
+    ckpts = Checkpointer(run_dir, create=False).steps() if os.path.isdir(os.path.join(run_dir, 'checkpoints')) else []
+    if not resume:
+        if has_run or ckpts:
+            raise RunDirError(
+                f'{run_dir!r} already holds a run; pass --resume to continue it, or choose a new --run-dir '
+                '(nothing was overwritten)'
+            )
+        return None
+    if not ckpts:
+        raise RunDirError(f'--resume: nothing to resume in {run_dir!r} (no checkpoint found); start it without --resume')
+    latest = ckpts[-1]
+    saved = RunConfig.from_json(Checkpointer(run_dir, create=False).read_meta(latest)['config'])
+    diffs = config_differences(saved, cfg)
+    if diffs:
+        lines = '\n'.join(f'  {k}: checkpoint {a!r}, now {b!r}' for k, a, b in ((k, *v) for k, v in diffs.items()))
+        raise ConfigMismatchError(
+            f'the checkpoint in {run_dir!r} was made with a different configuration:\n{lines}\n'
+            'resume with the same options (omit them to reuse the saved ones) or start a new --run-dir'
+        )
+    if latest >= cfg.steps:
+        raise RunDirError(f'{run_dir!r} is already trained to step {latest} (>= --steps {cfg.steps}); nothing to do')
+    return latest
+
+
+def train(cfg: RunConfig, run_dir: str, resume: bool = False, data=None, progress: bool = True) -> dict:
+    """Train all members of `cfg`; returns the summary (also written to run_dir/train_results.json)."""
+    resume_step = check_run_dir(cfg, run_dir, resume)
+    os.makedirs(run_dir, exist_ok=True)
+    if data is None:
+        from vgfm_mjx.data.ogbench_data import load_offline_dataset
+
+        data = load_offline_dataset(cfg.task_id, cfg.tasks, cfg.dataset_dir)
+    save_json_atomic(os.path.join(run_dir, CONFIG_FILE), cfg.to_json())
+    members = cfg.members()
+    agent = build_agent(cfg.agent, data.observations.shape[1], data.actions.shape[1])
+    device_data = DeviceData.from_offline(data)
+    states = init_members(agent, members, cfg.tasks)
+    ckpt = Checkpointer(run_dir)
+    train_log, eval_log = os.path.join(run_dir, logs.TRAIN_LOG), os.path.join(run_dir, logs.EVAL_LOG)
+    step = 0
+    if resume_step is not None:
+        states = ckpt.restore(resume_step, states)
+        step = resume_step
+        logs.truncate_after(train_log, step)
+        logs.truncate_after(eval_log, step)
+    successes = _successes_by_step(logs.read_rows(eval_log), cfg.agent.flow_steps, len(members))
+
+    chunk = make_train_chunk(agent)
+    backend = None
+    env_ids = [cfg.task_id.with_task(m['task']).env_id for m in members]
+    member_seeds = [m['seed'] for m in members]
+    meta = {'config': cfg.to_json(), 'members': members}
+    bar = tqdm(total=cfg.steps, initial=step, unit='step', dynamic_ncols=True, disable=not progress, file=sys.stderr)
+    try:
+        for n, do_eval in chunk_plan(step, cfg.steps, cfg.log_interval, cfg.eval_interval):
+            states, metrics = chunk(states, device_data, n)
+            metrics = jax.device_get(metrics)
+            step += n
+            bad = [m['member'] for i, m in enumerate(members) if not all(np.isfinite(v[i]) for v in metrics.values())]
+            if bad:
+                last = ckpt.latest_step()
+                raise TrainingDivergedError(
+                    f'NaN/inf in the training losses at step {step} for members {bad} '
+                    f'({[members[i] for i in bad]}). Nothing was saved for this step; the last good checkpoint '
+                    f'is {last if last is not None else "none"}. Try a smaller learning rate or larger --alpha.'
+                )
+            logs.append_rows(train_log, [_row(step, m, {k: v[i] for k, v in metrics.items()}) for i, m in enumerate(members)])
+            bar.update(n)
+            bar.set_postfix(_postfix(metrics, successes), refresh=False)
+            if do_eval:
+                if cfg.eval_episodes > 0:
+                    if backend is None:
+                        bar.set_description('building eval envs')
+                        backend = make_backend(cfg.eval_backend, env_ids, cfg.eval_episodes, cfg.eval_workers)
+                    bar.set_description('evaluating')
+                    seeds = episode_seeds(member_seeds, cfg.eval_episodes, eval_round=step)
+                    key = jax.random.fold_in(jax.random.PRNGKey(1_000_003), step)
+                    result = evaluate(backend, agent, states.actor_params, [cfg.agent.flow_steps], key, seeds)
+                    res = result[cfg.agent.flow_steps]
+                    successes[step] = res['success'].mean(axis=1)
+                    logs.append_rows(eval_log, [
+                        _row(step, m, {'flow_steps': cfg.agent.flow_steps, 'success': float(res['success'][i].mean()),
+                                       'episodes': cfg.eval_episodes, 'mean_length': float(res['length'][i].mean()),
+                                       'backend': cfg.eval_backend})
+                        for i, m in enumerate(members)
+                    ])
+                    bar.set_description('')
+                    bar.set_postfix(_postfix(metrics, successes), refresh=True)
+                ckpt.save(step, states, meta)
+    finally:
+        bar.close()
+        if backend is not None:
+            backend.close()
+        ckpt.close()
+    summary = summarize(members, successes)
+    save_json_atomic(os.path.join(run_dir, RESULTS_FILE), summary)
+    return summary
+
+
+def _row(step, member, values) -> dict:
+    return {'step': int(step), **member, **{k: _plain(v) for k, v in values.items()}}
+
+
+def _plain(v):
+    """JSON-friendly scalar: numpy/JAX numbers become Python int/float, strings stay."""
+    if isinstance(v, (str, bool, int)):
+        return v
+    v = np.asarray(v)
+    return int(v) if np.issubdtype(v.dtype, np.integer) else float(v)
+
+
+def _postfix(metrics, successes) -> dict:
+    out = {
+        'critic': f"{np.mean(metrics['critic/loss']):.3g}",
+        'fm': f"{np.mean(metrics['actor/fm_loss']):.3g}",
+        'Q': f"{np.mean(metrics['actor/q']):.3g}",
+    }
+    if successes:
+        out['success'] = f'{np.mean(successes[max(successes)]):.2f}'
+    return out
+
+
+def _successes_by_step(rows, flow_steps, num_members) -> dict[int, np.ndarray]:
+    by_step: dict[int, np.ndarray] = {}
+    for r in rows:
+        if r.get('flow_steps') == flow_steps:
+            by_step.setdefault(r['step'], np.full(num_members, np.nan))[r['member']] = r['success']
+    return by_step
+
+
+def summarize(members: list[dict], successes: dict[int, np.ndarray]) -> dict:
+    """Per member and per (task, alpha) group over seeds: last success and the OGBench score."""
+    if not successes:
+        return {'members': members, 'groups': [], 'eval_steps': []}
+    score = ogbench_score(successes)
+    rows = [dict(m, score=float(score[i]), last_success=float(successes[max(successes)][i])) for i, m in enumerate(members)]
+    groups = {}
+    for r in rows:
+        groups.setdefault((r['task'], r['alpha']), []).append(r['score'])
+    group_rows = [
+        {'task': t, 'alpha': a, 'seeds': len(v), 'score_mean': float(np.mean(v)), 'score_std': float(np.std(v))}
+        for (t, a), v in groups.items()
+    ]
+    return {'members': rows, 'groups': group_rows, 'eval_steps': sorted(successes)}
+
+
+def format_summary(summary: dict) -> str:
+    if not summary['groups']:
+        return 'no evaluations were run'
+    steps = summary['eval_steps'][-3:]
+    lines = [f'OGBench score = mean success over evaluations at steps {steps}', f"{'task':>4} {'alpha':>8} {'seeds':>5}  score (mean ± std over seeds)"]
+    for g in summary['groups']:
+        lines.append(f"{g['task']:>4} {g['alpha']:>8g} {g['seeds']:>5}  {100 * g['score_mean']:5.1f} ± {100 * g['score_std']:4.1f}")
+    return '\n'.join(lines)

@@ -1,0 +1,189 @@
+"""The compiled training loop: members (seed x alpha x task) vmapped, K gradient steps per lax.scan.
+
+The dataset lives on the accelerator and batches are drawn inside the jit; metrics come back once per
+chunk. Checkpoints (Orbax) and evaluation happen at every evaluation interval.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import itertools
+import json
+import math
+import os
+import time
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from vgfm_mjx.agents.vgfm import VGFM, Batch, VGFMConfig
+from vgfm_mjx.presets import TaskId, parse_env_id
+
+
+class ConfigMismatchError(RuntimeError):
+    pass
+
+
+class TrainingDivergedError(RuntimeError):
+    pass
+
+
+@dataclasses.dataclass(frozen=True)
+class RunConfig:
+    env_id: str = 'cube-single-play-singletask-task2-v0'
+    seeds: tuple[int, ...] = (0,)
+    alphas: tuple[float, ...] = (500.0,)
+    tasks: tuple[int, ...] = (2,)
+    steps: int = 1_000_000
+    eval_interval: int = 100_000
+    eval_episodes: int = 50
+    log_interval: int = 1_000  # gradient steps per compiled chunk (one host sync each)
+    eval_backend: str = 'cpu'
+    eval_workers: int | None = None
+    dataset_dir: str | None = None
+    agent: VGFMConfig = VGFMConfig()
+
+    @property
+    def task_id(self) -> TaskId:
+        return parse_env_id(self.env_id)
+
+    def members(self) -> list[dict]:
+        """One row per member, in the order of the member axis: task-major, then alpha, then seed."""
+        rows = itertools.product(self.tasks, self.alphas, self.seeds)
+        return [dict(member=i, task=int(t), alpha=float(a), seed=int(s)) for i, (t, a, s) in enumerate(rows)]
+
+    def to_json(self) -> dict:
+        d = dataclasses.asdict(self)
+        d['agent'] = dataclasses.asdict(self.agent)
+        return d
+
+    @classmethod
+    def from_json(cls, d: dict) -> 'RunConfig':
+        d = dict(d)
+        agent = dict(d.pop('agent'))
+        agent['hidden_dims'] = tuple(agent['hidden_dims'])
+        for k in ('seeds', 'alphas', 'tasks'):
+            d[k] = tuple(d[k])
+        return cls(agent=VGFMConfig(**agent), **d)
+
+
+# Fields that may differ between a run and its resumption (they do not change the trained parameters).
+RESUMABLE_FIELDS = ('steps', 'eval_workers', 'dataset_dir', 'eval_backend')
+
+
+def config_differences(saved: RunConfig, current: RunConfig) -> dict:
+    a, b = _flatten(saved.to_json()), _flatten(current.to_json())
+    return {k: (a.get(k), b.get(k)) for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k) and k not in RESUMABLE_FIELDS}
+
+
+def _flatten(d, prefix=''):
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flatten(v, f'{prefix}{k}.'))
+        else:
+            out[f'{prefix}{k}'] = list(v) if isinstance(v, (list, tuple)) else v
+    return out
+
+
+class DeviceData(flax.struct.PyTreeNode):
+    observations: jax.Array
+    actions: jax.Array
+    next_observations: jax.Array
+    rewards: jax.Array  # (n_tasks, N)
+    masks: jax.Array  # (n_tasks, N)
+
+    @classmethod
+    def from_offline(cls, data) -> 'DeviceData':
+        return cls(
+            observations=jnp.asarray(data.observations),
+            actions=jnp.asarray(data.actions),
+            next_observations=jnp.asarray(data.next_observations),
+            rewards=jnp.asarray(data.rewards),
+            masks=jnp.asarray(data.masks),
+        )
+
+
+def sample_batch(data: DeviceData, key, task_row, batch_size: int) -> Batch:
+    """Uniform minibatch drawn on device; `task_row` selects the member's relabelled rewards/masks."""
+    idx = jax.random.randint(key, (batch_size,), 0, data.observations.shape[0])
+    return Batch(
+        observations=data.observations[idx],
+        actions=data.actions[idx],
+        rewards=data.rewards[task_row, idx],
+        masks=data.masks[task_row, idx],
+        next_observations=data.next_observations[idx],
+    )
+
+
+def init_members(agent: VGFM, members: list[dict], tasks: tuple[int, ...]):
+    """Member-stacked train state. A member's key depends only on its seed (paired across alpha/task)."""
+    keys = jnp.stack([jax.random.PRNGKey(m['seed']) for m in members])
+    alphas = jnp.asarray([m['alpha'] for m in members], jnp.float32)
+    task_rows = jnp.asarray([tasks.index(m['task']) for m in members], jnp.int32)
+    return jax.jit(jax.vmap(agent.init))(keys, alphas, task_rows)
+
+
+def make_train_chunk(agent: VGFM):
+    """jit: (states, data, num_steps) -> (states, per-member metrics averaged over the chunk)."""
+    batch_size = agent.config.batch_size
+
+    def member_step(data, state):
+        key, k_batch, k_update = jax.random.split(state.key, 3)
+        batch = sample_batch(data, k_batch, state.task, batch_size)
+        return agent.update(state.replace(key=key), batch, k_update)
+
+    def chunk(states, data, num_steps):
+        def body(carry, _):
+            return jax.vmap(member_step, in_axes=(None, 0))(data, carry)
+
+        states, infos = jax.lax.scan(body, states, None, length=num_steps)
+        return states, jax.tree.map(lambda x: x.mean(axis=0), infos)
+
+    donate = () if jax.default_backend() == 'cpu' else (0,)  # CPU cannot donate; avoid its warning
+    return jax.jit(chunk, static_argnums=2, donate_argnums=donate)
+
+
+def chunk_plan(start: int, steps: int, log_interval: int, eval_interval: int) -> list[tuple[int, bool]]:
+    """(chunk length, evaluate after) from `start`; boundaries depend only on step numbers, so a resumed
+    run replays exactly the chunks of an uninterrupted one."""
+    plan, step = [], start
+    while step < steps:
+        next_eval = min((step // eval_interval + 1) * eval_interval, steps)
+        n = min(log_interval, next_eval - step)
+        step += n
+        plan.append((n, step == next_eval))
+    return plan
+
+
+def ogbench_score(successes_by_step: dict[int, np.ndarray], last: int = 3) -> np.ndarray:
+    """OGBench/FQL score: mean success of the last `last` evaluations (per member)."""
+    steps = sorted(successes_by_step)[-last:]
+    return np.mean([successes_by_step[s] for s in steps], axis=0)
+
+
+@functools.lru_cache(maxsize=None)
+def build_agent(agent_config: VGFMConfig, obs_dim: int, action_dim: int) -> VGFM:
+    return VGFM(agent_config, obs_dim, action_dim)
+
+
+def is_finite_metrics(metrics: dict) -> bool:
+    return all(np.all(np.isfinite(v)) for v in metrics.values())
+
+
+def now() -> float:
+    return time.perf_counter()
+
+
+def save_json_atomic(path: str, obj) -> None:
+    tmp = path + '.tmp'
+    with open(tmp, 'w') as f:
+        json.dump(obj, f, indent=2)
+    os.replace(tmp, path)
+
+
+def ceil_div(a: int, b: int) -> int:
+    return int(math.ceil(a / b))
