@@ -13,8 +13,10 @@ import os
 import sys
 import time
 
-from vgfm_mjx.cli import fail, parse_bool
-from vgfm_mjx.presets import check_known_to_ogbench, group_preset, parse_env_id
+os.environ.setdefault('MUJOCO_GL', 'egl')
+
+from vgfm_mjx.cli import fail, parse_bool  # noqa: E402
+from vgfm_mjx.presets import check_known_to_ogbench, group_preset, parse_env_id  # noqa: E402
 
 DEFAULT_ENV = 'cube-single-play-singletask-task2-v0'
 

@@ -89,7 +89,7 @@ def train(cfg: RunConfig, run_dir: str, resume: bool = False, data=None, progres
     backend = None
     env_ids = [cfg.task_id.with_task(m['task']).env_id for m in members]
     member_seeds = [m['seed'] for m in members]
-    meta = {'config': cfg.to_json(), 'members': members}
+    meta = {'config': cfg.to_json(), 'members': members, 'obs_dim': agent.obs_dim, 'action_dim': agent.action_dim}
     bar = tqdm(total=cfg.steps, initial=step, unit='step', dynamic_ncols=True, disable=not progress, file=sys.stderr)
     try:
         for n, do_eval in chunk_plan(step, cfg.steps, cfg.log_interval, cfg.eval_interval):
