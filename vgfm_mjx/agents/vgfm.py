@@ -155,8 +155,18 @@ class VGFM:
         return self.actor.apply({'params': actor_params}, obs, noisy_actions, t)
 
     def velocity(self, a_hat, noisy_actions, t):
-        """u = (a_hat - a_t) / (1 - t), with (1 - t) clamped from below (x-prediction, Eq. 5)."""
+        """u = (a_hat - a_t) / (1 - t) (x-prediction, Eq. 5). (1 - t) is clamped from below as a guard;
+        Alg. 2 only evaluates t <= 1 - 1/T, so the clamp never acts at inference for T <= 1/min_one_minus_t."""
         return (a_hat - noisy_actions) / jnp.maximum(1.0 - t, self.config.min_one_minus_t)
+
+    def fm_residual(self, a_hat, a1, t):
+        """u - (a_1 - a_0), computed as (a_hat - a_1) / (1 - t).
+
+        Both are equal because a_t + (1 - t)(a_1 - a_0) = a_1. Clamping (1 - t) here only caps the weight
+        1/(1 - t)^2 of samples with t near 1 (at 1/min_one_minus_t^2); the minimiser stays a_hat = a_1.
+        Clamping inside u instead would move the minimiser to a_t + eps (a_1 - a_0) for those t.
+        """
+        return (a_hat - a1) / jnp.maximum(1.0 - t, self.config.min_one_minus_t)
 
     def sample_actions(self, actor_params, obs, key, flow_steps: int):
         """Alg. 2: T Euler steps of the ODE from Gaussian noise; final action clipped to [-1, 1].
@@ -192,8 +202,7 @@ class VGFM:
         t = jax.random.uniform(k_time, a1.shape[:-1] + (1,))  # U[0, 1)
         at = (1.0 - t) * a0 + t * a1
         a_hat = self.predict(actor_params, batch.observations, at, t)
-        u = self.velocity(a_hat, at, t)
-        fm_loss = jnp.square(u - (a1 - a0)).mean()  # mean over batch and action dims (FQL's reduction)
+        fm_loss = jnp.square(self.fm_residual(a_hat, a1, t)).mean()  # mean over batch and dims (FQL's reduction)
 
         q_actions = jnp.clip(a_hat, -1.0, 1.0) if cfg.clip_actor_actions else a_hat
         qs = self.q_values(state.critic_params, batch.observations, q_actions)  # critic is not updated here

@@ -1,0 +1,113 @@
+"""The compiled multi-member loop: member independence, chunking, resume == uninterrupted."""
+
+import dataclasses
+import os
+
+import jax
+import numpy as np
+import pytest
+
+from vgfm_mjx import logs
+from vgfm_mjx.agents.vgfm import VGFMConfig
+from vgfm_mjx.checkpointing import Checkpointer
+from vgfm_mjx.data.ogbench_data import OfflineData
+from vgfm_mjx.runner import train
+from vgfm_mjx.training import (DeviceData, RunConfig, build_agent, chunk_plan, config_differences, init_members,
+                               make_train_chunk, ogbench_score)
+
+SMALL = VGFMConfig(hidden_dims=(32, 32), batch_size=32, target_flow_steps=2, flow_steps=2)
+
+
+def _data(n=500, tasks=(1, 2)):
+    rng = np.random.default_rng(0)
+    obs = rng.standard_normal((n, 6)).astype(np.float32)
+    rewards = -(rng.random((len(tasks), n)) < 0.8).astype(np.float32)
+    return OfflineData(observations=obs, actions=rng.uniform(-1, 1, (n, 2)).astype(np.float32),
+                       next_observations=np.roll(obs, -1, 0), rewards=rewards, masks=-rewards,
+                       terminals=np.zeros(n, np.float32), tasks=tasks)
+
+
+def _leaves(tree):
+    return [np.asarray(x) for x in jax.tree_util.tree_leaves(tree)]
+
+
+def test_member_of_a_vmapped_run_equals_a_single_member_run():
+    agent = build_agent(SMALL, 6, 2)
+    data = DeviceData.from_offline(_data())
+    members = [dict(member=i, seed=s, alpha=a, task=t) for i, (s, a, t) in enumerate([(0, 1.0, 1), (3, 10.0, 2), (5, 1.0, 1)])]
+    chunk = make_train_chunk(agent)
+    many, many_metrics = chunk(init_members(agent, members, (1, 2)), data, 25)
+    single, single_metrics = chunk(init_members(agent, [dict(members[1], member=0)], (1, 2)), data, 25)
+    for a, b in zip(_leaves(jax.tree_util.tree_map(lambda x: x[1], many)), _leaves(jax.tree_util.tree_map(lambda x: x[0], single))):
+        np.testing.assert_allclose(a, b, rtol=2e-5, atol=2e-6)
+    np.testing.assert_allclose(many_metrics['critic/loss'][1], single_metrics['critic/loss'][0], rtol=1e-5)
+    # members really differ (own seed, alpha and task row)
+    assert not np.allclose(_leaves(many.actor_params)[0][0], _leaves(many.actor_params)[0][1])
+
+
+def test_members_sharing_a_seed_share_initialisation_and_batches():
+    agent = build_agent(SMALL, 6, 2)
+    members = [dict(member=0, seed=7, alpha=1.0, task=1), dict(member=1, seed=7, alpha=100.0, task=1)]
+    states = init_members(agent, members, (1,))
+    for leaf in _leaves(states.actor_params):
+        np.testing.assert_array_equal(leaf[0], leaf[1])
+    np.testing.assert_array_equal(np.asarray(states.alpha), [1.0, 100.0])
+
+
+def test_chunk_plan_depends_only_on_step_numbers():
+    full = chunk_plan(0, 1000, 300, 500)
+    assert full == [(300, False), (200, True), (300, False), (200, True)]
+    assert chunk_plan(500, 1000, 300, 500) == full[2:]
+    assert sum(n for n, _ in chunk_plan(0, 1050, 100, 500)) == 1050
+    assert chunk_plan(0, 1050, 100, 500)[-1] == (50, True)
+
+
+def test_ogbench_score_is_mean_of_last_three_evaluations():
+    s = {100: np.array([0.0, 0.0]), 200: np.array([0.2, 0.4]), 300: np.array([0.4, 0.4]), 400: np.array([0.6, 1.0])}
+    np.testing.assert_allclose(ogbench_score(s), [0.4, 0.6])
+
+
+def test_config_differences_ignore_run_length_only():
+    a = RunConfig(agent=SMALL)
+    assert config_differences(a, dataclasses.replace(a, steps=5)) == {}
+    d = config_differences(a, dataclasses.replace(a, alphas=(1.0,), agent=SMALL.replace(lr=1.0)))
+    assert set(d) == {'alphas', 'agent.lr'}
+    assert RunConfig.from_json(a.to_json()) == a
+
+
+def test_resume_equals_uninterrupted(tmp_path):
+    data = _data()
+    cfg = RunConfig(env_id='cube-single-play-singletask-task1-v0', seeds=(0, 1), alphas=(3.0,), tasks=(1, 2),
+                    steps=60, eval_interval=20, eval_episodes=0, log_interval=7, agent=SMALL)
+    train(cfg, str(tmp_path / 'full'), data=data, progress=False)
+
+    part = str(tmp_path / 'part')
+    train(dataclasses.replace(cfg, steps=40), part, data=data, progress=False)
+    # an interruption after the checkpoint at 40 leaves log rows beyond it; resuming must drop them
+    logs.append_rows(os.path.join(part, logs.TRAIN_LOG), [{'step': 47, 'member': 0, 'junk': True}])
+    train(cfg, part, resume=True, data=data, progress=False)
+
+    agent = build_agent(SMALL, 6, 2)
+    abstract = jax.eval_shape(lambda: init_members(agent, cfg.members(), cfg.tasks))
+    full_state = Checkpointer(str(tmp_path / 'full'), create=False).restore(60, abstract)
+    part_state = Checkpointer(part, create=False).restore(60, abstract)
+    for a, b in zip(_leaves(full_state), _leaves(part_state)):
+        np.testing.assert_array_equal(a, b)
+    assert Checkpointer(part, create=False).steps() == [20, 40, 60]
+    rows = logs.read_rows(os.path.join(part, logs.TRAIN_LOG))
+    full_rows = logs.read_rows(os.path.join(str(tmp_path / 'full'), logs.TRAIN_LOG))
+    assert not any(r.get('junk') for r in rows)
+    assert [(r['step'], r['member']) for r in rows] == [(r['step'], r['member']) for r in full_rows]
+    np.testing.assert_allclose([r['critic/loss'] for r in rows], [r['critic/loss'] for r in full_rows], rtol=0, atol=0)
+
+
+def test_nan_stops_training_without_saving(tmp_path):
+    from vgfm_mjx.training import TrainingDivergedError
+
+    data = _data()
+    data.rewards[:] = np.nan
+    cfg = RunConfig(env_id='cube-single-play-singletask-task1-v0', seeds=(0,), alphas=(3.0,), tasks=(1, 2),
+                    steps=20, eval_interval=10, eval_episodes=0, log_interval=10, agent=SMALL)
+    with pytest.raises(TrainingDivergedError, match='NaN'):
+        train(cfg, str(tmp_path / 'nan'), data=data, progress=False)
+    assert Checkpointer(str(tmp_path / 'nan'), create=False).steps() == []
