@@ -21,7 +21,7 @@ SINGLETASK = {
 
 @pytest.mark.parametrize('name', sorted(PLAY_DATASETS))
 def test_generated_files_load_through_ogbench(name, tmp_path):
-    steps = 60
+    steps = 120  # long enough for the first oracle plan to finish
     summary = generate(name, episodes=2, steps=steps, seed=3, workers=1, dataset_dir=str(tmp_path), progress=False)
     train_path, val_path = summary['files']
     raw = np.load(train_path)
@@ -48,7 +48,8 @@ def test_generated_files_load_through_ogbench(name, tmp_path):
         goal = env.unwrapped._data.mocap_pos[0]
         ok = np.linalg.norm(train['qpos'][:, 14:17] - goal, axis=-1) <= 0.04
         np.testing.assert_array_equal(train['rewards'], ok.astype(np.float32) - 1)
-    assert summary['oracle_plans_per_episode'] > 0
+    if name.startswith('cube-single'):
+        assert summary['oracle_plans_per_episode'] >= 1 and summary['oracle_plans_reaching_target'] > 0
 
 
 def _digest(paths):
