@@ -27,6 +27,9 @@ from vgfm_mjx.data.ogbench_data import OfflineData  # noqa: E402
 from vgfm_mjx.training import DeviceData, init_members, make_train_chunk  # noqa: E402
 
 
+VARIANT = os.environ.get('BENCH_VARIANT', 'default')
+
+
 def synthetic_data(n: int, obs_dim: int, action_dim: int, seed: int = 0) -> OfflineData:
     rng = np.random.default_rng(seed)
     obs = rng.standard_normal((n, obs_dim), dtype=np.float32)
@@ -41,11 +44,11 @@ def synthetic_data(n: int, obs_dim: int, action_dim: int, seed: int = 0) -> Offl
     )
 
 
-def bench_compiled(agent, data, seeds: int, chunk: int, repeats: int, profile_dir: str | None = None) -> dict:
+def bench_compiled(agent, data, seeds: int, chunk: int, repeats: int, profile_dir: str | None = None, unroll: int = 1) -> dict:
     members = [dict(member=i, seed=i, alpha=500.0, task=1) for i in range(seeds)]
     states = init_members(agent, members, (1,))
     device_data = DeviceData.from_offline(data)
-    chunk_fn = make_train_chunk(agent)
+    chunk_fn = make_train_chunk(agent, unroll=unroll)
     t0 = time.perf_counter()
     compiled = chunk_fn.lower(states, device_data, chunk).compile()
     compile_s = time.perf_counter() - t0
@@ -63,7 +66,7 @@ def bench_compiled(agent, data, seeds: int, chunk: int, repeats: int, profile_di
                 states, m = compiled(states, device_data)
             jax.block_until_ready(m)
     t = float(np.median(times))
-    return {'mode': 'compiled', 'seeds': seeds, 'chunk': chunk, 'compile_s': compile_s, 'chunk_s': t,
+    return {'mode': 'compiled', 'variant': VARIANT, 'unroll': unroll, 'seeds': seeds, 'chunk': chunk, 'compile_s': compile_s, 'chunk_s': t,
             'steps_per_s': chunk / t, 'seed_steps_per_s': seeds * chunk / t,
             'spread': float((max(times) - min(times)) / t), 'finite': bool(np.isfinite(jax.device_get(m['critic/loss'])).all())}
 
@@ -98,7 +101,7 @@ def bench_reference_loop(agent, data, steps: int) -> dict:
             jax.device_get(info)
     jax.block_until_ready(info)
     t = time.perf_counter() - t0
-    return {'mode': 'reference-loop', 'seeds': 1, 'chunk': 1, 'compile_s': compile_s, 'chunk_s': t / steps,
+    return {'mode': 'reference-loop', 'variant': VARIANT, 'unroll': 1, 'seeds': 1, 'chunk': 1, 'compile_s': compile_s, 'chunk_s': t / steps,
             'steps_per_s': steps / t, 'seed_steps_per_s': steps / t, 'spread': 0.0, 'finite': True}
 
 
@@ -111,10 +114,14 @@ def main() -> int:
     p.add_argument('--hidden', type=int, nargs='+', default=[512, 512, 512, 512])
     p.add_argument('--target-flow-steps', type=int, default=5)
     p.add_argument('--reference-steps', type=int, default=2000, help='0 skips the reference-style loop')
+    p.add_argument('--unroll', type=int, default=1, help='lax.scan unroll of the training chunk')
+    p.add_argument('--matmul-precision', default=None, help="jax_default_matmul_precision (e.g. tensorfloat32)")
     p.add_argument('--profile', help='write a perfetto trace of the first --seeds value here')
-    p.add_argument('--json', help='write the rows here')
+    p.add_argument('--json', help='append the rows here (JSON lines)')
     args = p.parse_args()
 
+    if args.matmul_precision:
+        jax.config.update('jax_default_matmul_precision', args.matmul_precision)
     cfg = VGFMConfig(hidden_dims=tuple(args.hidden), target_flow_steps=args.target_flow_steps)
     agent = VGFM(cfg, obs_dim=28, action_dim=5)
     data = synthetic_data(args.dataset_size, 28, 5)
@@ -122,17 +129,19 @@ def main() -> int:
     print(f'device: {device.device_kind} ({jax.default_backend()}), jax {jax.__version__}', flush=True)
     rows = []
     for i, s in enumerate(args.seeds):
-        rows.append(bench_compiled(agent, data, s, args.chunk, args.repeats, args.profile if i == 0 else None))
+        rows.append(bench_compiled(agent, data, s, args.chunk, args.repeats, args.profile if i == 0 else None, args.unroll))
         print(json.dumps(rows[-1]), flush=True)
     if args.reference_steps:
         rows.append(bench_reference_loop(agent, data, args.reference_steps))
         print(json.dumps(rows[-1]), flush=True)
     if args.json:
-        with open(args.json, 'w') as f:
-            json.dump({'device': device.device_kind, 'jax': jax.__version__, 'rows': rows}, f, indent=2)
+        with open(args.json, 'a') as f:
+            for r in rows:
+                f.write(json.dumps({'device': device.device_kind, 'jax': jax.__version__, 'xla_flags': os.environ.get('XLA_FLAGS', ''), **r}) + '\n')
     ref = next((r for r in rows if r['mode'] == 'reference-loop'), None)
     one = next((r for r in rows if r['mode'] == 'compiled' and r['seeds'] == 1), None)
-    print(f'\n{"mode":<15}{"seeds":>6}{"steps/s":>10}{"seed-steps/s":>14}{"compile s":>11}{"vs 1 seed":>11}{"vs ref":>9}')
+    print(f'\nvariant {VARIANT}, unroll {args.unroll}, XLA_FLAGS={os.environ.get("XLA_FLAGS", "")!r}')
+    print(f'{"mode":<15}{"seeds":>6}{"steps/s":>10}{"seed-steps/s":>14}{"compile s":>11}{"vs 1 seed":>11}{"vs ref":>9}')
     for r in rows:
         vs1 = f"{r['seed_steps_per_s'] / one['seed_steps_per_s']:.2f}x" if one else '-'
         vsr = f"{r['seed_steps_per_s'] / ref['seed_steps_per_s']:.1f}x" if ref else '-'

@@ -127,8 +127,10 @@ def init_members(agent: VGFM, members: list[dict], tasks: tuple[int, ...]):
     return jax.jit(jax.vmap(agent.init))(keys, alphas, task_rows)
 
 
-def make_train_chunk(agent: VGFM):
-    """jit: (states, data, num_steps) -> (states, per-member metrics averaged over the chunk)."""
+def make_train_chunk(agent: VGFM, unroll: int = 1):
+    """jit: (states, data, num_steps) -> (states, per-member metrics averaged over the chunk).
+
+    `unroll` > 1 unrolls that many steps per loop iteration (a speed knob; results are unchanged)."""
     batch_size = agent.config.batch_size
 
     def member_step(data, state):
@@ -140,7 +142,7 @@ def make_train_chunk(agent: VGFM):
         def body(carry, _):
             return jax.vmap(member_step, in_axes=(None, 0))(data, carry)
 
-        states, infos = jax.lax.scan(body, states, None, length=num_steps)
+        states, infos = jax.lax.scan(body, states, None, length=num_steps, unroll=min(unroll, num_steps))
         return states, jax.tree.map(lambda x: x.mean(axis=0), infos)
 
     donate = () if jax.default_backend() == 'cpu' else (0,)  # CPU cannot donate; avoid its warning

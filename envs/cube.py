@@ -1,0 +1,95 @@
+"""cube-single-play / cube-double-play singletask environments in MJX (OGBench's CubeEnv, task mode)."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from envs.interface import EnvState
+from envs.manipspace import XYZ_CENTER, XYZ_SCALE, ManipSpaceMjx
+
+GOAL_TOLERANCE = 0.04  # OGBench: a cube is at its goal within 4 cm
+
+
+def yaw_of_quat(q):
+    """OGBench's lie.SO3.compute_yaw_radians."""
+    return jnp.arctan2(2 * (q[..., 0] * q[..., 3] + q[..., 1] * q[..., 2]), 1 - 2 * (q[..., 2] ** 2 + q[..., 3] ** 2))
+
+
+def z_quat(yaw):
+    """lie.SO3.from_z_radians(yaw).wxyz."""
+    return jnp.stack([jnp.cos(yaw / 2), jnp.zeros_like(yaw), jnp.zeros_like(yaw), jnp.sin(yaw / 2)], axis=-1)
+
+
+class CubeMjx(ManipSpaceMjx):
+    def __init__(self, env_id: str, impl: str = 'jax', success_timing: str = 'pre'):
+        super().__init__(env_id, impl, success_timing)
+        u = self.reference.unwrapped
+        self.num_cubes = int(u._num_cubes)
+        self.num_subtasks = self.num_cubes
+        task = u.task_infos[u.cur_task_id - 1]  # the singletask id fixes the task (no cube permutation)
+        self.task_id = int(u.cur_task_id)
+        self.init_xyzs = np.asarray(task['init_xyzs'])
+        self.goal_xyzs = np.asarray(task['goal_xyzs'])
+        m = u._model
+        self.cube_qpos = np.asarray([m.jnt_qposadr[m.joint(f'object_joint_{i}').id] for i in range(self.num_cubes)])
+        self.target_mocap = np.asarray(u._cube_target_mocap_ids)
+        self.observation_size = 19 + 9 * self.num_cubes
+
+    def cube_xyz(self, qpos):
+        return jnp.stack([qpos[a:a + 3] for a in self.cube_qpos])
+
+    def cube_quat(self, qpos):
+        return jnp.stack([qpos[a + 3:a + 7] for a in self.cube_qpos])
+
+    def task_successes(self, d, extras):
+        return jnp.linalg.norm(self.cube_xyz(d.qpos) - extras['goal_xyzs'], axis=-1) <= GOAL_TOLERANCE
+
+    def observation(self, d, extras):
+        c = jnp.asarray(XYZ_CENTER, d.qpos.dtype)
+        xyz, quat = self.cube_xyz(d.qpos), self.cube_quat(d.qpos)
+        yaw = yaw_of_quat(quat)
+        cubes = jnp.concatenate([(xyz - c) * XYZ_SCALE, quat, jnp.cos(yaw)[:, None], jnp.sin(yaw)[:, None]], axis=1)
+        return jnp.concatenate([self.proprio_obs(d), cubes.reshape(-1)])
+
+    def reset(self, key: jax.Array) -> EnvState:
+        """OGBench's task-mode reset: home arm, IK to a random pinch pose, cubes at the task's initial
+        positions with U(+-1 cm) xy noise and a uniform yaw. (OGBench's goal-observation pass before it
+        restores qpos/qvel and leaves only stale ctrl/cfrc_ext behind, which the first step overwrites.)"""
+        dtype = jnp.zeros(()).dtype
+        k_arm, k_xy, k_yaw = jax.random.split(key, 3)
+        qpos = jnp.asarray(self.qpos0, dtype).at[self.arm_qpos].set(jnp.asarray(self.home_qpos, dtype))
+        qpos = qpos.at[self.arm_qpos].set(self.initialize_arm(k_arm, dtype))
+        xy_noise = jax.random.uniform(k_xy, (self.num_cubes, 2), dtype, -0.01, 0.01)
+        yaws = jax.random.uniform(k_yaw, (self.num_cubes,), dtype, 0.0, 2 * jnp.pi)
+        xyz = jnp.asarray(self.init_xyzs, dtype).at[:, :2].add(xy_noise)
+        for i, adr in enumerate(self.cube_qpos):
+            qpos = qpos.at[adr:adr + 3].set(xyz[i]).at[adr + 3:adr + 7].set(z_quat(yaws[i]))
+        d = self.new_data(qpos)
+        goals = jnp.asarray(self.goal_xyzs, dtype)
+        d = d.replace(mocap_pos=d.mocap_pos.at[self.target_mocap].set(goals))
+        extras = {'goal_xyzs': goals, 'success': jnp.zeros((), bool)}  # OGBench forces _success False at reset
+        zero = jnp.zeros((), dtype)
+        return EnvState(data=d, obs=self.observation(d, extras), reward=zero, done=jnp.zeros((), bool),
+                        terminated=jnp.zeros((), bool), success=jnp.zeros((), bool), step=jnp.zeros((), jnp.int32),
+                        extras=extras)
+
+    def state_from_reference(self, ref_env) -> EnvState:
+        """An MJX state equal to the OGBench CPU env's current state (qpos, qvel, ctrl, act, contact
+        forces, cached success), for one-step parity checks."""
+        u = ref_env.unwrapped
+        dtype = jnp.zeros(()).dtype
+        d = self.new_data(jnp.asarray(u._data.qpos, dtype))
+        d = d.replace(qvel=jnp.asarray(u._data.qvel, dtype), ctrl=jnp.asarray(u._data.ctrl, dtype),
+                      act=jnp.asarray(u._data.act, dtype), time=jnp.asarray(u._data.time, dtype),
+                      qacc_warmstart=jnp.asarray(u._data.qacc_warmstart, dtype))
+        d = d.replace(site_xpos=jnp.asarray(u._data.site_xpos, dtype),
+                      site_xmat=jnp.asarray(u._data.site_xmat, dtype).reshape(d.site_xmat.shape))
+        d = d.replace(_impl=d._impl.replace(cfrc_ext=jnp.asarray(u._data.cfrc_ext, dtype)))  # stale, as in MuJoCo
+        goals = jnp.asarray(u._data.mocap_pos[self.target_mocap], dtype)
+        extras = {'goal_xyzs': goals, 'success': jnp.asarray(bool(u._success))}
+        zero = jnp.zeros((), dtype)
+        return EnvState(data=d, obs=self.observation(d, extras), reward=zero, done=jnp.zeros((), bool),
+                        terminated=jnp.zeros((), bool), success=jnp.zeros((), bool), step=jnp.zeros((), jnp.int32),
+                        extras=extras)

@@ -1,0 +1,37 @@
+"""The functional environment interface shared by every MJX port: reset(key) -> state, step(state, action) -> state.
+
+`EnvState` is a pytree, so `jax.vmap` batches environments and `jax.lax.scan` rolls them out.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import flax.struct
+import jax
+
+
+class EnvState(flax.struct.PyTreeNode):
+    data: Any  # mjx.Data
+    obs: jax.Array
+    reward: jax.Array  # reward of the last step (OGBench's value; 0 after reset)
+    done: jax.Array  # terminated or truncated at the last step
+    terminated: jax.Array
+    success: jax.Array  # OGBench's info['success'] of the last step
+    step: jax.Array  # steps taken in this episode
+    extras: dict  # family-specific state (goals, cached success, button states, ...)
+
+
+class MjxEnv:
+    """Base of the ports. Subclasses set the sizes and implement `reset` and `step` as pure functions."""
+
+    env_id: str
+    observation_size: int
+    action_size: int = 5
+    max_episode_steps: int
+
+    def reset(self, key: jax.Array) -> EnvState:
+        raise NotImplementedError
+
+    def step(self, state: EnvState, action: jax.Array) -> EnvState:
+        raise NotImplementedError

@@ -1,0 +1,200 @@
+"""Shared machinery of OGBench's manipulation environments (UR5e + Robotiq 2F-85) inside MJX.
+
+The MuJoCo model is OGBench's own: the CPU environment is built once, reset (which compiles it and applies
+OGBench's actuator gain edits), and its `MjModel` is uploaded to MJX. The only changes are those MJX needs,
+all made in `prepare_model` (listed in MJX_MODEL_CHANGES) and covered by the parity figures in docs/parity.md.
+"""
+
+from __future__ import annotations
+
+import copy
+import os
+import warnings
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from mujoco import mjx
+
+from envs.controllers import DiffIK, quat_mul, yaw_of_mat
+from envs.interface import EnvState, MjxEnv
+
+XYZ_CENTER = np.array([0.425, 0.0, 0.0])
+XYZ_SCALE = 10.0
+GRIPPER_SCALE = 3.0
+ACTION_SCALE = np.array([0.05, 0.05, 0.05, 0.3, 1.0])  # OGBench's unnormalisation of the relative action
+
+# What the JAX backend (impl='jax') needs changed in OGBench's model. impl='warp' uses the model unchanged.
+MJX_MODEL_CHANGES = {
+    'jax': (
+        "the UR5e wrist_3 'eef_collision' cylinder (r 0.04, half-length 0.02) becomes a box of half-sizes "
+        '(0.04, 0.04, 0.02): MJX-JAX has no cylinder-mesh/cylinder-box collisions; the box keeps the axial extent',
+        'the Robotiq 2F-85 mesh geoms (base_mount, base, drivers, couplers, spring links, followers) stop '
+        'colliding (contype = conaffinity = 0): convex-mesh collisions dominate MJX cost; the pads (boxes), which '
+        'hold the objects, keep colliding',
+    ),
+    'warp': (),
+}
+
+
+def make_ogbench_env(env_id: str, **kwargs):
+    warnings.filterwarnings('ignore')
+    os.environ.setdefault('MUJOCO_GL', 'egl')
+    import ogbench
+
+    env = ogbench.make_env_and_datasets(env_id, env_only=True, **kwargs)
+    env.reset(seed=0)  # compiles the model and applies OGBench's post-compilation edits
+    return env
+
+
+def prepare_model(model: mujoco.MjModel, impl: str) -> mujoco.MjModel:
+    """A copy of OGBench's compiled model with the changes of MJX_MODEL_CHANGES[impl]."""
+    if impl not in MJX_MODEL_CHANGES:
+        raise ValueError(f"impl must be one of {list(MJX_MODEL_CHANGES)}, got {impl!r}")
+    m = copy.deepcopy(model)
+    if impl == 'jax':
+        wrist = m.body('ur5e/wrist_3_link').id
+        for g in range(m.ngeom):
+            collides = m.geom_contype[g] or m.geom_conaffinity[g]
+            if m.geom_type[g] == mujoco.mjtGeom.mjGEOM_CYLINDER and m.geom_bodyid[g] == wrist and collides:
+                r, h = m.geom_size[g, 0], m.geom_size[g, 1]
+                m.geom_type[g] = mujoco.mjtGeom.mjGEOM_BOX
+                m.geom_size[g] = (r, r, h)
+                m.geom_rbound[g] = np.sqrt(2 * r * r + h * h)
+                m.geom_aabb[g] = (0, 0, 0, r, r, h)
+            elif m.geom_type[g] == mujoco.mjtGeom.mjGEOM_MESH and collides and 'robotiq' in m.body(m.geom_bodyid[g]).name:
+                m.geom_contype[g] = 0
+                m.geom_conaffinity[g] = 0
+    return m
+
+
+class ManipSpaceMjx(MjxEnv):
+    """Arm, gripper, IK controller, proprioceptive observation and step loop shared by cube and scene."""
+
+    def __init__(self, env_id: str, impl: str = 'jax', success_timing: str = 'pre'):
+        if success_timing not in ('pre', 'post'):
+            raise ValueError("success_timing must be 'pre' (OGBench >= 1.2) or 'post' (before 1.2)")
+        self.env_id = env_id
+        self.impl = impl
+        self.success_timing = success_timing
+        ref = make_ogbench_env(env_id)
+        u = ref.unwrapped
+        self.reference = ref  # OGBench's CPU env, kept for tasks, constants and parity tools
+        self.max_episode_steps = ref.spec.max_episode_steps
+        self.mj_model = prepare_model(u._model, impl)
+        self.model = mjx.put_model(self.mj_model, impl=impl)
+        self.n_substeps = int(round(u._control_timestep / u._model.opt.timestep))
+        self.ik = DiffIK(u._ik._model)
+
+        m = u._model
+        self.arm_qpos = np.asarray(m.jnt_qposadr[u._arm_joint_ids])
+        self.arm_dofs = np.asarray(m.jnt_dofadr[u._arm_joint_ids])
+        self.arm_actuators = np.asarray(u._arm_actuator_ids)
+        self.gripper_actuators = np.asarray(u._gripper_actuator_ids)
+        self.gripper_qpos = int(m.jnt_qposadr[u._gripper_opening_joint_id])
+        self.pinch_site = int(u._pinch_site_id)
+        self.right_pad_body = int(m.body('ur5e/robotiq/right_pad').id)
+        self.home_qpos = np.asarray(u._home_qpos)
+        self.workspace_bounds = np.asarray(u._workspace_bounds)
+        self.arm_sampling_bounds = np.asarray(u._arm_sampling_bounds)
+        self.t_pa_pos = np.asarray(u._T_pa.translation())
+        self.t_pa_quat = np.asarray(u._T_pa.rotation().wxyz)
+        self.qpos0 = np.asarray(m.qpos0)
+        self.action_size = 5
+
+    # -------------------------------------------------------------------------------- controller
+    def _down_quat(self, yaw):
+        """Rz(yaw) * R_down (R_down: 180 degrees about x) as wxyz."""
+        return jnp.stack([jnp.zeros_like(yaw), jnp.cos(yaw / 2), jnp.sin(yaw / 2), jnp.zeros_like(yaw)])
+
+    def _attachment_target(self, pinch_pos, yaw):
+        """Pinch pose (pos, Rz(yaw) R_down) -> attachment-site pose through OGBench's fixed T_pa."""
+        q = self._down_quat(yaw)
+        w, v = q[0], q[1:]
+        t = jnp.asarray(self.t_pa_pos, pinch_pos.dtype)
+        rotated = t + 2 * w * jnp.cross(v, t) + 2 * jnp.cross(v, jnp.cross(v, t))  # R(q) t
+        return pinch_pos + rotated, quat_mul(q, jnp.asarray(self.t_pa_quat, pinch_pos.dtype))
+
+    def _solve_arm(self, pinch_pos, yaw, q_start):
+        pos, quat = self._attachment_target(pinch_pos, yaw)
+        return self.ik.solve(pos, quat, q_start)
+
+    def set_control(self, d, action):
+        """OGBench's `set_control`: relative end-effector action -> IK joint targets and gripper command."""
+        a = action * jnp.asarray(ACTION_SCALE, action.dtype)
+        pinch_pos = d.site_xpos[self.pinch_site]
+        yaw = yaw_of_mat(d.site_xmat[self.pinch_site])
+        opening = jnp.clip(d.qpos[self.gripper_qpos] / 0.8, 0.0, 1.0)
+        lo, hi = (jnp.asarray(b, pinch_pos.dtype) for b in self.workspace_bounds)
+        target_pos = jnp.clip(pinch_pos + a[:3], lo, hi)
+        total = yaw + a[3]
+        target_yaw = jnp.arctan2(jnp.sin(total), jnp.cos(total))  # the yaw of Rz(a) Rz(yaw) R_down^-1
+        target_opening = jnp.clip(opening + a[4], 0.0, 1.0)
+        q_target = self._solve_arm(target_pos, target_yaw, d.qpos[self.arm_qpos])
+        ctrl = d.ctrl.at[self.arm_actuators].set(q_target)
+        ctrl = ctrl.at[self.gripper_actuators].set(255.0 * target_opening)
+        return d.replace(ctrl=ctrl)
+
+    def physics(self, d):
+        """25 physics substeps (implicitfast, 2 ms) and the contact forces of mj_rnePostConstraint."""
+        d = jax.lax.fori_loop(0, self.n_substeps, lambda _, x: mjx.step(self.model, x), d)
+        return mjx.rne_postconstraint(self.model, d)
+
+    # ------------------------------------------------------------------------------- observation
+    def proprio_obs(self, d):
+        """The 19 common entries (OGBench's compute_observation, states)."""
+        c = jnp.asarray(XYZ_CENTER, d.qpos.dtype)
+        yaw = yaw_of_mat(d.site_xmat[self.pinch_site])
+        contact = jnp.clip(jnp.linalg.norm(d.cfrc_ext[self.right_pad_body]) / 50.0, 0.0, 1.0)
+        return jnp.concatenate([
+            d.qpos[self.arm_qpos], d.qvel[self.arm_dofs], (d.site_xpos[self.pinch_site] - c) * XYZ_SCALE,
+            jnp.stack([jnp.cos(yaw), jnp.sin(yaw)]),
+            jnp.clip(d.qpos[self.gripper_qpos] / 0.8, 0.0, 1.0)[None] * GRIPPER_SCALE, contact[None],
+        ])
+
+    # ------------------------------------------------------------------------------------- reset
+    def initialize_arm(self, key, dtype):
+        """OGBench's initialize_arm: pinch target ~ U(arm bounds), yaw ~ U(-pi, pi), IK from home."""
+        k_pos, k_yaw = jax.random.split(key)
+        lo, hi = (jnp.asarray(b, dtype) for b in self.arm_sampling_bounds)
+        pos = jax.random.uniform(k_pos, (3,), dtype, lo, hi)
+        yaw = jax.random.uniform(k_yaw, (), dtype, -jnp.pi, jnp.pi)
+        return self._solve_arm(pos, yaw, jnp.asarray(self.home_qpos, dtype))
+
+    def new_data(self, qpos):
+        d = mjx.make_data(self.model)
+        return mjx.forward(self.model, d.replace(qpos=qpos))
+
+    # -------------------------------------------------------------------------------------- step
+    def task_successes(self, d, extras):
+        """Per-subtask booleans of the state in d (family-specific)."""
+        raise NotImplementedError
+
+    def observation(self, d, extras):
+        raise NotImplementedError
+
+    def post_physics(self, d, extras):
+        """Family logic after the physics (scene's buttons); returns (d, extras)."""
+        return d, extras
+
+    def step(self, state: EnvState, action: jax.Array) -> EnvState:
+        """OGBench's ManipSpaceEnv.step for one environment (vmap for many)."""
+        d, extras = state.data, state.extras
+        action = jnp.asarray(action, d.qpos.dtype)
+        pre_success = extras['success']
+        pre_reward = jnp.sum(self.task_successes(d, extras)) - self.num_subtasks
+        d = self.set_control(d, action)
+        d = self.physics(d)
+        d, extras = self.post_physics(d, extras)
+        post_ok = self.task_successes(d, extras)
+        extras = dict(extras, success=jnp.all(post_ok))
+        if self.success_timing == 'pre':
+            success, reward = pre_success, pre_reward
+        else:
+            success, reward = extras['success'], jnp.sum(post_ok) - self.num_subtasks
+        step = state.step + 1
+        terminated = success
+        done = terminated | (step >= self.max_episode_steps)
+        return EnvState(data=d, obs=self.observation(d, extras), reward=reward.astype(d.qpos.dtype), done=done,
+                        terminated=terminated, success=success, step=step, extras=extras)
