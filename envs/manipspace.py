@@ -17,6 +17,7 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
+from envs import physics
 from envs.controllers import DiffIK, quat_mul, yaw_of_mat
 from envs.interface import EnvState, MjxEnv
 
@@ -138,7 +139,8 @@ class ManipSpaceMjx(MjxEnv):
 
     def physics(self, d):
         """25 physics substeps (implicitfast, 2 ms) and the contact forces of mj_rnePostConstraint."""
-        d = jax.lax.fori_loop(0, self.n_substeps, lambda _, x: mjx.step(self.model, x), d)
+        step = physics.step if self.impl == 'jax' else mjx.step
+        d = jax.lax.fori_loop(0, self.n_substeps, lambda _, x: step(self.model, x), d)
         return mjx.rne_postconstraint(self.model, d)
 
     # ------------------------------------------------------------------------------- observation
