@@ -1,6 +1,5 @@
 """The clamp-aware implicitfast step of envs.physics against C MuJoCo's mj_step (float64)."""
 
-import copy
 import warnings
 
 import jax

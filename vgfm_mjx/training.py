@@ -10,9 +10,7 @@ import dataclasses
 import functools
 import itertools
 import json
-import math
 import os
-import time
 
 import flax.struct
 import jax
@@ -172,20 +170,8 @@ def build_agent(agent_config: VGFMConfig, obs_dim: int, action_dim: int) -> VGFM
     return VGFM(agent_config, obs_dim, action_dim)
 
 
-def is_finite_metrics(metrics: dict) -> bool:
-    return all(np.all(np.isfinite(v)) for v in metrics.values())
-
-
-def now() -> float:
-    return time.perf_counter()
-
-
 def save_json_atomic(path: str, obj) -> None:
     tmp = path + '.tmp'
     with open(tmp, 'w') as f:
         json.dump(obj, f, indent=2)
     os.replace(tmp, path)
-
-
-def ceil_div(a: int, b: int) -> int:
-    return int(math.ceil(a / b))
