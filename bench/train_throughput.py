@@ -115,13 +115,17 @@ def main() -> int:
     p.add_argument('--reference-steps', type=int, default=2000, help='0 skips the reference-style loop')
     p.add_argument('--unroll', type=int, default=1, help='lax.scan unroll of the training chunk')
     p.add_argument('--matmul-precision', default=None, help="jax_default_matmul_precision (e.g. tensorfloat32)")
+    p.add_argument('--compute-dtype', default='float32', choices=['float32', 'bfloat16'])
+    p.add_argument('--prng', default=None, help="jax_default_prng_impl (e.g. rbg)")
     p.add_argument('--profile', help='write a perfetto trace of the first --seeds value here')
     p.add_argument('--json', help='append the rows here (JSON lines)')
     args = p.parse_args()
 
+    if args.prng:
+        jax.config.update('jax_default_prng_impl', args.prng)
     if args.matmul_precision:
         jax.config.update('jax_default_matmul_precision', args.matmul_precision)
-    cfg = VGFMConfig(hidden_dims=tuple(args.hidden), target_flow_steps=args.target_flow_steps)
+    cfg = VGFMConfig(hidden_dims=tuple(args.hidden), target_flow_steps=args.target_flow_steps, compute_dtype=args.compute_dtype)
     agent = VGFM(cfg, obs_dim=28, action_dim=5)
     data = synthetic_data(args.dataset_size, 28, 5)
     device = jax.devices()[0]

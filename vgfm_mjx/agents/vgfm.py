@@ -40,6 +40,7 @@ class VGFMConfig:
     actor_q_agg: str = 'mean'  # which Q feeds L_Q: 'mean' (FQL) | 'min' | 'first' (TD3)
     normalize_q_loss: bool = False  # divide L_Q by stop_grad(mean |Q|) (TD3+BC's lambda); paper: off
     clip_actor_actions: bool = True  # clip a_hat to [-1, 1] before the critic in L_Q (as FQL does)
+    compute_dtype: str = 'float32'  # activations/matmuls of both networks; 'bfloat16' is a speed option
 
     def replace(self, **kwargs) -> 'VGFMConfig':
         return dataclasses.replace(self, **kwargs)
@@ -52,14 +53,15 @@ class MLP(nn.Module):
     hidden_dims: tuple[int, ...]
     out_dim: int
     layer_norm: bool = False
+    dtype: str = 'float32'  # compute dtype; parameters and the output stay float32
 
     @nn.compact
     def __call__(self, x):
         for width in self.hidden_dims:
-            x = nn.gelu(nn.Dense(width, kernel_init=_default_init)(x))
+            x = nn.gelu(nn.Dense(width, kernel_init=_default_init, dtype=self.dtype)(x))
             if self.layer_norm:
-                x = nn.LayerNorm()(x)
-        return nn.Dense(self.out_dim, kernel_init=_default_init)(x)
+                x = nn.LayerNorm(dtype=self.dtype)(x)
+        return nn.Dense(self.out_dim, kernel_init=_default_init, dtype=self.dtype)(x).astype(jnp.float32)
 
 
 class XPredActor(nn.Module):
@@ -68,11 +70,12 @@ class XPredActor(nn.Module):
     hidden_dims: tuple[int, ...]
     action_dim: int
     layer_norm: bool = False
+    dtype: str = 'float32'
 
     @nn.compact
     def __call__(self, obs, noisy_actions, times):
         x = jnp.concatenate([obs, noisy_actions, times], axis=-1)
-        return MLP(self.hidden_dims, self.action_dim, self.layer_norm)(x)
+        return MLP(self.hidden_dims, self.action_dim, self.layer_norm, self.dtype)(x)
 
 
 class QEnsemble(nn.Module):
@@ -81,6 +84,7 @@ class QEnsemble(nn.Module):
     hidden_dims: tuple[int, ...]
     num_critics: int = 2
     layer_norm: bool = True
+    dtype: str = 'float32'
 
     @nn.compact
     def __call__(self, obs, actions):
@@ -92,7 +96,7 @@ class QEnsemble(nn.Module):
             out_axes=0,
             axis_size=self.num_critics,
         )
-        q = ensemble(self.hidden_dims, 1, self.layer_norm)(jnp.concatenate([obs, actions], axis=-1))
+        q = ensemble(self.hidden_dims, 1, self.layer_norm, self.dtype)(jnp.concatenate([obs, actions], axis=-1))
         return q[..., 0]
 
 
@@ -125,8 +129,10 @@ class VGFM:
         self.config = config
         self.obs_dim = obs_dim
         self.action_dim = action_dim
-        self.actor = XPredActor(config.hidden_dims, action_dim, config.actor_layer_norm)
-        self.critic = QEnsemble(config.hidden_dims, config.num_critics, config.critic_layer_norm)
+        if config.compute_dtype not in ('float32', 'bfloat16'):
+            raise ValueError(f"compute_dtype must be 'float32' or 'bfloat16', got {config.compute_dtype!r}")
+        self.actor = XPredActor(config.hidden_dims, action_dim, config.actor_layer_norm, config.compute_dtype)
+        self.critic = QEnsemble(config.hidden_dims, config.num_critics, config.critic_layer_norm, config.compute_dtype)
         self.actor_tx = optax.adam(config.lr)
         self.critic_tx = optax.adam(config.lr)
 
