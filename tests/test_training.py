@@ -111,3 +111,13 @@ def test_nan_stops_training_without_saving(tmp_path):
     with pytest.raises(TrainingDivergedError, match='NaN'):
         train(cfg, str(tmp_path / 'nan'), data=data, progress=False)
     assert Checkpointer(str(tmp_path / 'nan'), create=False).steps() == []
+
+
+def test_bfloat16_compute_trains_with_float32_parameters():
+    agent = build_agent(SMALL.replace(compute_dtype='bfloat16'), 6, 2)
+    data = DeviceData.from_offline(_data())
+    states = init_members(agent, [dict(member=0, seed=0, alpha=1.0, task=1)], (1, 2))
+    new, metrics = make_train_chunk(agent)(states, data, 10)
+    assert all(leaf.dtype == np.float32 for leaf in _leaves(new.actor_params) + _leaves(new.critic_params))
+    assert all(np.isfinite(v).all() for v in jax.device_get(metrics).values())
+    assert not np.allclose(_leaves(new.actor_params)[0], _leaves(states.actor_params)[0])
