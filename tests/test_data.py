@@ -42,6 +42,8 @@ def test_missing_dataset_says_how_to_get_it(tmp_path, monkeypatch):
     assert 'scene-play-v0' in message and 'python -m vgfm_mjx.data generate scene-play-v0' in message
     assert '--generate-missing' in message
     assert list(tmp_path.iterdir()) == []
+    with pytest.raises(DatasetMissingError, match='cannot be regenerated here'):
+        load_offline_dataset(parse_env_id('antmaze-large-navigate-singletask-task1-v0'), (1,), str(tmp_path))
 
 
 def test_env_id_parsing_and_presets():

@@ -50,12 +50,18 @@ def ensure_dataset(task_id: TaskId, dataset_dir: str | None, download_timeout_s:
         for path in (train + '.tmp', val + '.tmp'):  # OGBench's partial downloads never look complete
             if os.path.exists(path):
                 os.remove(path)
+        from vgfm_mjx.data.generate import PLAY_DATASETS
+
+        if task_id.dataset_name in PLAY_DATASETS:
+            how = (f'  - regenerate it offline with OGBench\'s oracles: {generate_command(task_id, dataset_dir)}\n'
+                   f'    (or add --generate-missing to train.py)')
+        else:
+            how = '  - (this dataset cannot be regenerated here: it needs OGBench\'s expert policies)'
         raise DatasetMissingError(
             f'dataset {task_id.dataset_name!r} is not in {os.path.dirname(train)} and could not be downloaded '
             f'({type(e).__name__}: {e}).\n'
             f'  - copy {os.path.basename(train)} and {os.path.basename(val)} there (or pass --dataset-dir DIR), or\n'
-            f'  - regenerate it offline with OGBench\'s oracles: {generate_command(task_id, dataset_dir)}\n'
-            f'    (or add --generate-missing to train.py)'
+            f'{how}'
         ) from None
     finally:
         socket.setdefaulttimeout(old_timeout)
