@@ -21,6 +21,8 @@ import warnings
 
 import numpy as np
 
+from vgfm_mjx.data.ogbench_data import dataset_files
+
 NOISE = 0.1
 NOISE_SMOOTHING = 0.5
 
@@ -143,11 +145,6 @@ def _write_atomic(path: str, arrays: dict) -> None:
             os.remove(tmp)
 
 
-def output_paths(name: str, dataset_dir: str | None) -> tuple[str, str]:
-    root = os.path.expanduser(dataset_dir or '~/.ogbench/data')
-    return os.path.join(root, f'{name}.npz'), os.path.join(root, f'{name}-val.npz')
-
-
 def generate(name: str, episodes: int = 1000, steps: int = 1001, seed: int = 0, workers: int | None = None,
              dataset_dir: str | None = None, force: bool = False, progress: bool = True) -> dict:
     """Generate NAME.npz (episodes) and NAME-val.npz (max(1, episodes // 10)); returns a summary."""
@@ -155,7 +152,7 @@ def generate(name: str, episodes: int = 1000, steps: int = 1001, seed: int = 0, 
         raise ValueError(f'cannot generate {name!r}: supported datasets are {", ".join(PLAY_DATASETS)}')
     if episodes < 1 or steps < 2:
         raise ValueError('--episodes must be >= 1 and --steps >= 2')
-    train_path, val_path = output_paths(name, dataset_dir)
+    train_path, val_path = dataset_files(name, dataset_dir)
     existing = [p for p in (train_path, val_path) if os.path.exists(p)]
     if existing and not force:
         raise FileExistsError(f'{", ".join(existing)} already exist; pass --force to overwrite them')
@@ -201,7 +198,7 @@ def generate(name: str, episodes: int = 1000, steps: int = 1001, seed: int = 0, 
 
 def generate_if_missing(task_id, dataset_dir: str | None) -> None:
     """For train.py --generate-missing: generate the full dataset of `task_id` unless its files exist."""
-    train_path, val_path = output_paths(task_id.dataset_name, dataset_dir)
+    train_path, val_path = dataset_files(task_id.dataset_name, dataset_dir)
     if os.path.exists(train_path) and os.path.exists(val_path):
         return
     if task_id.dataset_name not in PLAY_DATASETS:

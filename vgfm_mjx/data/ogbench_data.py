@@ -22,10 +22,14 @@ class DatasetMissingError(RuntimeError):
     pass
 
 
-def dataset_paths(task_id: TaskId, dataset_dir: str | None) -> tuple[str, str]:
+def dataset_files(dataset_name: str, dataset_dir: str | None) -> tuple[str, str]:
+    """Where OGBench keeps (and looks for) NAME.npz and NAME-val.npz."""
     root = os.path.expanduser(dataset_dir or DEFAULT_DATASET_DIR)
-    train = os.path.join(root, f'{task_id.dataset_name}.npz')
-    return train, train.replace('.npz', '-val.npz')
+    return os.path.join(root, f'{dataset_name}.npz'), os.path.join(root, f'{dataset_name}-val.npz')
+
+
+def dataset_paths(task_id: TaskId, dataset_dir: str | None) -> tuple[str, str]:
+    return dataset_files(task_id.dataset_name, dataset_dir)
 
 
 def generate_command(task_id: TaskId, dataset_dir: str | None) -> str:
