@@ -24,9 +24,9 @@ def test_implicitfast_step_matches_c_mujoco_with_saturated_servos():
         mx = mjx.put_model(model, impl='jax')
         step = jax.jit(physics.step)
         plain = jax.jit(mjx.step)
-        # (0.2, 100): every servo clamps; (0.0, 30): the arm servos do not. The gripper command saturates its
-        # tendon actuator in both (an unsaturated gripper actuator still differs: docs/parity.md).
-        for offset, grip in [(0.2, 100.0), (0.0, 30.0)]:
+        # (0.2, 100): every servo and the gripper clamp; (0.0, 30): the arm servos do not; (0.0, 5) and
+        # (0.02, 5): the gripper's tendon actuator is unsaturated (its cross terms matter), wrists clamp in the last
+        for offset, grip in [(0.2, 100.0), (0.0, 30.0), (0.0, 5.0), (0.02, 5.0)]:
             d = mujoco.MjData(model)
             d.qpos[:], d.qvel[:], d.mocap_pos[:] = u._data.qpos, u._data.qvel, u._data.mocap_pos
             d.ctrl[:] = np.r_[u._data.qpos[:6] + offset, grip]
