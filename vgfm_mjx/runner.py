@@ -38,7 +38,8 @@ RESULTS_FILE = 'train_results.json'
 def check_run_dir(cfg: RunConfig, run_dir: str, resume: bool) -> int | None:
     """Validate run_dir for a new or resumed run; returns the step to resume from (None for a new run)."""
     has_run = os.path.exists(os.path.join(run_dir, CONFIG_FILE))
-    ckpts = Checkpointer(run_dir, create=False).steps() if os.path.isdir(os.path.join(run_dir, 'checkpoints')) else []
+    ckpt = Checkpointer(run_dir, create=False) if os.path.isdir(os.path.join(run_dir, 'checkpoints')) else None
+    ckpts = ckpt.steps() if ckpt else []
     if not resume:
         if has_run or ckpts:
             raise RunDirError(
@@ -49,7 +50,7 @@ def check_run_dir(cfg: RunConfig, run_dir: str, resume: bool) -> int | None:
     if not ckpts:
         raise RunDirError(f'--resume: nothing to resume in {run_dir!r} (no checkpoint found); start it without --resume')
     latest = ckpts[-1]
-    saved = RunConfig.from_json(Checkpointer(run_dir, create=False).read_meta(latest)['config'])
+    saved = RunConfig.from_json(ckpt.read_meta(latest)['config'])
     diffs = config_differences(saved, cfg)
     if diffs:
         lines = '\n'.join(f'  {k}: checkpoint {a!r}, now {b!r}' for k, a, b in ((k, *v) for k, v in diffs.items()))

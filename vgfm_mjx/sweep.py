@@ -48,14 +48,14 @@ def sweep(run_dir: str, flow_steps: list[int], which: str = 'latest', episodes: 
           backend_name: str | None = None, workers: int | None = None, out_dir: str | None = None) -> dict:
     ckpt = Checkpointer(run_dir, create=False)
     steps = select_steps(ckpt.steps(), which)
-    cfg, agent, _, members = load_actor_params(run_dir, steps[0], ckpt)
+    cfg, agent, first_params, members = load_actor_params(run_dir, steps[0], ckpt)
     episodes = episodes or cfg.eval_episodes or 50
     env_ids = [cfg.task_id.with_task(m['task']).env_id for m in members]
     backend = make_backend(backend_name or cfg.eval_backend, env_ids, episodes, workers)
     per_step = {}
     try:
         for step in steps:
-            _, _, actor_params, _ = load_actor_params(run_dir, step, ckpt)
+            actor_params = first_params if step == steps[0] else load_actor_params(run_dir, step, ckpt)[2]
             seeds = episode_seeds([m['seed'] for m in members], episodes, eval_round=step)
             key = jax.random.fold_in(jax.random.PRNGKey(2_000_003), step)
             t0 = time.perf_counter()
