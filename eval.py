@@ -23,7 +23,7 @@ def main(argv=None) -> int:
     p.add_argument('--flow-steps', type=int, nargs='+', default=[1, 2, 5, 10], help='values of T (default 1 2 5 10)')
     p.add_argument('--checkpoint', default='latest', help="a step, 'latest' (default), 'last3' or 'all'")
     p.add_argument('--episodes', type=int, help="episodes per member (default: the run's --eval-episodes)")
-    p.add_argument('--eval-backend', choices=['cpu', 'mjx'], help="default: the run's backend")
+    p.add_argument('--eval-backend', choices=['auto', 'cpu', 'mjx'], help="default: the run's backend")
     p.add_argument('--eval-workers', type=int, help='processes for the cpu backend (default: all cores)')
     p.add_argument('--out-dir', help='where to write results (default: a new folder under RUN_DIR/eval/)')
     args = p.parse_args(argv)

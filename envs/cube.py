@@ -28,10 +28,11 @@ class CubeMjx(ManipSpaceMjx):
         u = self.reference.unwrapped
         self.num_cubes = int(u._num_cubes)
         self.num_subtasks = self.num_cubes
-        task = u.task_infos[u.cur_task_id - 1]  # the singletask id fixes the task (no cube permutation)
-        self.task_id = int(u.cur_task_id)
-        self.init_xyzs = np.asarray(task['init_xyzs'])
-        self.goal_xyzs = np.asarray(task['goal_xyzs'])
+        self.task_id = int(u.cur_task_id)  # the singletask id fixes the task (no cube permutation)
+        # All tasks of the dataset, so members evaluating different tasks share one vmap (reset_task).
+        self.task_init_xyzs = np.stack([np.asarray(t['init_xyzs']) for t in u.task_infos])
+        self.task_goal_xyzs = np.stack([np.asarray(t['goal_xyzs']) for t in u.task_infos])
+        self.num_tasks = len(u.task_infos)
         m = u._model
         self.cube_qpos = np.asarray([m.jnt_qposadr[m.joint(f'object_joint_{i}').id] for i in range(self.num_cubes)])
         self.target_mocap = np.asarray(u._cube_target_mocap_ids)
@@ -54,7 +55,10 @@ class CubeMjx(ManipSpaceMjx):
         return jnp.concatenate([self.proprio_obs(d), cubes.reshape(-1)])
 
     def reset(self, key: jax.Array) -> EnvState:
-        """OGBench's task-mode reset: home arm, IK to a random pinch pose, cubes at the task's initial
+        return self.reset_task(key, self.task_id - 1)
+
+    def reset_task(self, key: jax.Array, task_index) -> EnvState:
+        """Reset into task `task_index` (0-based, may be traced). OGBench's task-mode reset: home arm, IK to a random pinch pose, cubes at the task's initial
         positions with U(+-1 cm) xy noise and a uniform yaw. (OGBench's goal-observation pass before it
         restores qpos/qvel and leaves only stale ctrl/cfrc_ext behind, which the first step overwrites.)"""
         dtype = jnp.zeros(()).dtype
@@ -63,11 +67,11 @@ class CubeMjx(ManipSpaceMjx):
         qpos = qpos.at[self.arm_qpos].set(self.initialize_arm(k_arm, dtype))
         xy_noise = jax.random.uniform(k_xy, (self.num_cubes, 2), dtype, -0.01, 0.01)
         yaws = jax.random.uniform(k_yaw, (self.num_cubes,), dtype, 0.0, 2 * jnp.pi)
-        xyz = jnp.asarray(self.init_xyzs, dtype).at[:, :2].add(xy_noise)
+        xyz = jnp.asarray(self.task_init_xyzs, dtype)[task_index].at[:, :2].add(xy_noise)
         for i, adr in enumerate(self.cube_qpos):
             qpos = qpos.at[adr:adr + 3].set(xyz[i]).at[adr + 3:adr + 7].set(z_quat(yaws[i]))
         d = self.new_data(qpos)
-        goals = jnp.asarray(self.goal_xyzs, dtype)
+        goals = jnp.asarray(self.task_goal_xyzs, dtype)[task_index]
         d = d.replace(mocap_pos=d.mocap_pos.at[self.target_mocap].set(goals))
         extras = {'goal_xyzs': goals, 'success': jnp.zeros((), bool)}  # OGBench forces _success False at reset
         zero = jnp.zeros((), dtype)
@@ -75,21 +79,34 @@ class CubeMjx(ManipSpaceMjx):
                         terminated=jnp.zeros((), bool), success=jnp.zeros((), bool), step=jnp.zeros((), jnp.int32),
                         extras=extras)
 
-    def state_from_reference(self, ref_env) -> EnvState:
-        """An MJX state equal to the OGBench CPU env's current state (qpos, qvel, ctrl, act, contact
-        forces, cached success), for one-step parity checks."""
+    def reference_arrays(self, ref_env) -> dict:
+        """The OGBench CPU env's current state as numpy arrays (stack several for `state_from_arrays`)."""
         u = ref_env.unwrapped
+        d = u._data
+        return {'qpos': d.qpos.copy(), 'qvel': d.qvel.copy(), 'ctrl': d.ctrl.copy(), 'act': d.act.copy(),
+                'time': np.asarray(d.time), 'qacc_warmstart': d.qacc_warmstart.copy(), 'site_xpos': d.site_xpos.copy(),
+                'site_xmat': d.site_xmat.copy(), 'cfrc_ext': d.cfrc_ext.copy(),
+                'goal_xyzs': d.mocap_pos[self.target_mocap].copy(), 'success': np.asarray(bool(u._success))}
+
+    def state_from_arrays(self, a: dict) -> EnvState:
+        """An MJX state equal to a `reference_arrays` snapshot (qpos, qvel, ctrl, act, warm start, the stale
+        site poses and contact forces MuJoCo leaves in mjData, cached success); pure, so it can be vmapped."""
         dtype = jnp.zeros(()).dtype
-        d = self.new_data(jnp.asarray(u._data.qpos, dtype))
-        d = d.replace(qvel=jnp.asarray(u._data.qvel, dtype), ctrl=jnp.asarray(u._data.ctrl, dtype),
-                      act=jnp.asarray(u._data.act, dtype), time=jnp.asarray(u._data.time, dtype),
-                      qacc_warmstart=jnp.asarray(u._data.qacc_warmstart, dtype))
-        d = d.replace(site_xpos=jnp.asarray(u._data.site_xpos, dtype),
-                      site_xmat=jnp.asarray(u._data.site_xmat, dtype).reshape(d.site_xmat.shape))
-        d = d.replace(_impl=d._impl.replace(cfrc_ext=jnp.asarray(u._data.cfrc_ext, dtype)))  # stale, as in MuJoCo
-        goals = jnp.asarray(u._data.mocap_pos[self.target_mocap], dtype)
-        extras = {'goal_xyzs': goals, 'success': jnp.asarray(bool(u._success))}
+        d = self.new_data(jnp.asarray(a['qpos'], dtype))
+        d = d.replace(qvel=jnp.asarray(a['qvel'], dtype), ctrl=jnp.asarray(a['ctrl'], dtype),
+                      act=jnp.asarray(a['act'], dtype), time=jnp.asarray(a['time'], dtype),
+                      qacc_warmstart=jnp.asarray(a['qacc_warmstart'], dtype))
+        d = d.replace(site_xpos=jnp.asarray(a['site_xpos'], dtype),
+                      site_xmat=jnp.asarray(a['site_xmat'], dtype).reshape(d.site_xmat.shape))
+        d = d.replace(_impl=d._impl.replace(cfrc_ext=jnp.asarray(a['cfrc_ext'], dtype)))  # stale, as in MuJoCo
+        goals = jnp.asarray(a['goal_xyzs'], dtype)
+        d = d.replace(mocap_pos=d.mocap_pos.at[self.target_mocap].set(goals))
+        extras = {'goal_xyzs': goals, 'success': jnp.asarray(a['success'], bool)}
         zero = jnp.zeros((), dtype)
         return EnvState(data=d, obs=self.observation(d, extras), reward=zero, done=jnp.zeros((), bool),
                         terminated=jnp.zeros((), bool), success=jnp.zeros((), bool), step=jnp.zeros((), jnp.int32),
                         extras=extras)
+
+    def state_from_reference(self, ref_env) -> EnvState:
+        """An MJX state equal to the OGBench CPU env's current state, for one-step parity checks."""
+        return self.state_from_arrays(self.reference_arrays(ref_env))

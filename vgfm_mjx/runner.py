@@ -122,7 +122,7 @@ def train(cfg: RunConfig, run_dir: str, resume: bool = False, data=None, progres
                     logs.append_rows(eval_log, [
                         _row(step, m, {'flow_steps': cfg.agent.flow_steps, 'success': float(res['success'][i].mean()),
                                        'episodes': cfg.eval_episodes, 'mean_length': float(res['length'][i].mean()),
-                                       'backend': cfg.eval_backend})
+                                       'backend': backend.name})
                         for i, m in enumerate(members)
                     ])
                     bar.set_description('')

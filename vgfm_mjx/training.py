@@ -39,7 +39,7 @@ class RunConfig:
     eval_interval: int = 100_000
     eval_episodes: int = 50
     log_interval: int = 1_000  # gradient steps per compiled chunk (one host sync each)
-    eval_backend: str = 'cpu'
+    eval_backend: str = 'auto'  # 'auto' | 'cpu' | 'mjx' (vgfm_mjx.evaluation.resolve_backend)
     eval_workers: int | None = None
     dataset_dir: str | None = None
     agent: VGFMConfig = VGFMConfig()

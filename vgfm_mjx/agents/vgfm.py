@@ -179,10 +179,10 @@ class VGFM:
 
         `flow_steps` is static. With T = 1 this is exactly one a_hat call at t = 0 (u = a_hat - x0).
         """
-        x = jax.random.normal(key, obs.shape[:-1] + (self.action_dim,))
+        x = jax.random.normal(key, obs.shape[:-1] + (self.action_dim,), jnp.float32)  # float32 also under x64
         dt = 1.0 / flow_steps
         for i in range(flow_steps):  # static, small T: unrolled
-            t = jnp.full(obs.shape[:-1] + (1,), i * dt)
+            t = jnp.full(obs.shape[:-1] + (1,), i * dt, jnp.float32)
             a_hat = self.predict(actor_params, obs, x, t)
             x = x + self.velocity(a_hat, x, t) * dt
         return jnp.clip(x, -1.0, 1.0)

@@ -1,7 +1,10 @@
-"""Policy evaluation behind one function; backends (cpu reference now, mjx later) plug in by name.
+"""Policy evaluation behind one function; backends plug in by name.
 
-A backend is built once per run for fixed members and episode count and offers
-`run(policy, episode_seeds, key) -> {'success': (M, E), 'length': (M, E)}` and `close()`.
+'cpu' is the reference: OGBench's own MuJoCo environments in worker processes, in lockstep. 'mjx' runs the
+MJX ports of `envs` (where one exists) as one jitted rollout on the accelerator. A backend is built once per
+run for fixed members and episode count and offers
+`run_many(policies, actor_params, episode_seeds, key) -> [{'success': (M, E), 'length': (M, E)}, ...]`
+(one result per policy, all from the same initial states) and `close()`.
 """
 
 from __future__ import annotations
@@ -11,20 +14,37 @@ import functools
 import jax
 import numpy as np
 
-BACKENDS = ('cpu',)
+BACKENDS = ('auto', 'cpu', 'mjx')
+
+
+def resolve_backend(name: str, env_id: str) -> str:
+    """'auto' -> 'mjx' when the environment has an MJX port and JAX runs on a GPU, else 'cpu'."""
+    if name not in BACKENDS:
+        raise ValueError(f'unknown eval backend {name!r}; choose one of {BACKENDS}')
+    if name != 'auto':
+        return name
+    from envs import registry
+
+    return 'mjx' if registry.has_port(env_id) and jax.default_backend() == 'gpu' else 'cpu'
 
 
 def make_backend(name: str, env_ids: list[str], episodes: int, workers: int | None = None):
+    name = resolve_backend(name, env_ids[0])
     if name == 'cpu':
         from vgfm_mjx.evaluation.cpu import CPUBackend
 
         return CPUBackend(env_ids, episodes, workers=workers)
-    if name == 'mjx':
-        raise ValueError(
-            "eval backend 'mjx' is not available yet for these environments (the MJX ports are not in this "
-            "version); use --eval-backend cpu"
-        )
-    raise ValueError(f'unknown eval backend {name!r}; choose one of {BACKENDS}')
+    from envs import registry
+
+    for env_id in set(env_ids):
+        if not registry.has_port(env_id):
+            raise ValueError(
+                f'eval backend mjx: {env_id!r} has no MJX port yet (ports: {", ".join(registry.known_env_ids())}); '
+                'use --eval-backend cpu'
+            )
+    from vgfm_mjx.evaluation.mjx import MJXBackend
+
+    return MJXBackend(env_ids, episodes)
 
 
 def episode_seeds(member_seeds, episodes: int, eval_round: int) -> np.ndarray:
@@ -38,25 +58,18 @@ def episode_seeds(member_seeds, episodes: int, eval_round: int) -> np.ndarray:
 
 
 @functools.lru_cache(maxsize=None)
-def _member_policy(agent, flow_steps: int):
-    """jit(vmap over members) of Alg. 2 for one T; obs (M, E, D), one key per member."""
+def member_policy(agent, flow_steps: int):
+    """vmap over members of Alg. 2 for one T: (actor_params, obs (M, E, D), keys (M, 2)) -> (M, E, A).
+    Cached, so a backend can reuse what it compiled for the same (agent, T)."""
 
     def policy(actor_params, obs, keys):
         return jax.vmap(lambda p, o, k: agent.sample_actions(p, o, k, flow_steps))(actor_params, obs, keys)
 
-    return jax.jit(policy)
+    return policy
 
 
 def evaluate(backend, agent, actor_params, flow_steps_list, key, seeds: np.ndarray) -> dict[int, dict]:
     """Evaluate member-stacked `actor_params` with each T in `flow_steps_list`; same initial states for every T."""
-    results = {}
-    num_members = seeds.shape[0]
-    for flow_steps in flow_steps_list:
-        policy_fn = _member_policy(agent, int(flow_steps))
-        key, run_key = jax.random.split(key)
-
-        def policy(obs, step_key, _fn=policy_fn):
-            return _fn(actor_params, obs, jax.random.split(step_key, num_members))
-
-        results[int(flow_steps)] = backend.run(policy, seeds, run_key)
-    return results
+    flow_steps_list = [int(t) for t in flow_steps_list]
+    policies = [member_policy(agent, t) for t in flow_steps_list]
+    return dict(zip(flow_steps_list, backend.run_many(policies, actor_params, seeds, key)))

@@ -7,12 +7,20 @@ ends on OGBench's termination (success) or its TimeLimit; its success is `info['
 
 from __future__ import annotations
 
+import functools
 import multiprocessing as mp
 import os
 
 import numpy as np
 
 from vgfm_mjx.evaluation.cpu_worker import worker_main
+
+
+@functools.lru_cache(maxsize=None)
+def _jitted(policy):
+    import jax
+
+    return jax.jit(policy)
 
 
 class CPUBackend:
@@ -75,6 +83,19 @@ class CPUBackend:
             lengths += active
             active &= ~done
         return {'success': success.reshape(M, E).astype(np.float32), 'length': lengths.reshape(M, E)}
+
+    def run_many(self, policies, actor_params, episode_seeds: np.ndarray, key) -> list[dict]:
+        """`run` once per member policy (actor_params, obs (M, E, D), keys (M, 2)) -> actions, each with
+        its own key and the same initial states."""
+        import jax
+
+        out = []
+        for policy in policies:
+            key, run_key = jax.random.split(key)
+            fn = _jitted(policy)
+            out.append(self.run(lambda obs, k, fn=fn: fn(actor_params, obs, jax.random.split(k, self.num_members)),
+                                episode_seeds, run_key))
+        return out
 
     def close(self) -> None:
         for conn, proc in zip(self._conns, self._procs):

@@ -1,0 +1,143 @@
+"""Parity of an MJX port with OGBench's own MuJoCo environment: the figures of docs/parity.md.
+
+  python -m envs.parity cube-single-play-singletask-task2-v0 --resets 200 --states 128 --horizon 20
+
+1. Reset distribution: per observation component, mean and std over N resets in both; the z-score of the
+   mean difference (two-sample, unequal variances) and the ratio of the stds.
+2. One-step agreement: states reached by OGBench (reset + k random actions) are copied into MJX; the same
+   random action is applied in both; max abs error per observation block, and disagreements in reward,
+   success and termination.
+3. Open-loop agreement: from those states, the same random action sequence for `horizon` steps; the median
+   and max over states of the observation error after each step (contacts make this diverge eventually).
+
+Closed-loop success parity (4) compares evaluation backends with a trained policy: `eval.py --eval-backend`.
+--precision float64 (default) runs the MJX env in JAX's x64 mode, as the mjx evaluation backend does;
+float32 shows the solver fragility described in docs/parity.md. Prints a JSON line last.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from envs import registry
+
+
+def observation_blocks(env) -> dict[str, slice]:
+    """Named slices of a manipulation observation (OGBench's compute_observation order)."""
+    blocks = {'arm_qpos': slice(0, 6), 'arm_qvel': slice(6, 12), 'effector_pos': slice(12, 15),
+              'effector_yaw': slice(15, 17), 'gripper': slice(17, 18), 'gripper_contact': slice(18, 19)}
+    for i in range(getattr(env, 'num_cubes', 0)):
+        blocks[f'cube{i}_pos'] = slice(19 + 9 * i, 22 + 9 * i)
+        blocks[f'cube{i}_quat_yaw'] = slice(22 + 9 * i, 28 + 9 * i)
+    return blocks
+
+
+def reset_statistics(env, n: int, seed: int) -> dict:
+    ref = env.reference
+    ref_obs = np.stack([ref.reset(seed=seed + i)[0] for i in range(n)])
+    keys = jax.random.split(jax.random.PRNGKey(seed), n)
+    mjx_obs = np.asarray(jax.jit(jax.vmap(env.reset))(keys).obs, np.float64)
+    m_r, m_m = ref_obs.mean(0), mjx_obs.mean(0)
+    s_r, s_m = ref_obs.std(0, ddof=1), mjx_obs.std(0, ddof=1)
+    se = np.sqrt(s_r ** 2 / n + s_m ** 2 / n)
+    varying = s_r > 1e-9
+    z = np.where(varying, (m_m - m_r) / np.where(varying, se, 1.0), 0.0)
+    const_err = np.abs(m_m - m_r)[~varying]
+    ranges = [np.abs(mjx_obs.min(0) - ref_obs.min(0)), np.abs(mjx_obs.max(0) - ref_obs.max(0))]
+    return {
+        'resets': n, 'varying_components': int(varying.sum()),
+        'max_abs_z': float(np.abs(z).max()), 'components_abs_z_over_3': int((np.abs(z) > 3).sum()),
+        'std_ratio_range': [float((s_m / s_r)[varying].min()), float((s_m / s_r)[varying].max())],
+        'constant_components_max_err': float(const_err.max()) if const_err.size else 0.0,
+        'max_range_edge_err': float(np.max(ranges)),
+        'per_component': {'ref_mean': m_r.tolist(), 'mjx_mean': m_m.tolist(), 'ref_std': s_r.tolist(),
+                          'mjx_std': s_m.tolist(), 'z': z.tolist()},
+    }
+
+
+def reference_trajectories(env, states: int, horizon: int, max_warmup: int, seed: int):
+    """OGBench states after reset + k random steps, then `horizon` random actions with their outcomes."""
+    ref, rng = env.reference, np.random.default_rng(seed)
+    snaps, actions, obs, rewards, successes, terms = [], [], [], [], [], []
+    for i in range(states):
+        ref.reset(seed=seed + i)
+        for _ in range(int(rng.integers(0, max_warmup + 1))):
+            ref.step(rng.uniform(-1, 1, env.action_size))
+        snaps.append(env.reference_arrays(ref))
+        acts = rng.uniform(-1, 1, (horizon, env.action_size))
+        o, r, s, t = [], [], [], []
+        for a in acts:
+            ob, rew, term, _, info = ref.step(a)
+            o.append(ob), r.append(rew), s.append(info['success']), t.append(term)
+        actions.append(acts), obs.append(o), rewards.append(r), successes.append(s), terms.append(t)
+    stacked = {k: np.stack([s[k] for s in snaps]) for k in snaps[0]}
+    return stacked, np.asarray(actions), np.asarray(obs), np.asarray(rewards), np.asarray(successes), np.asarray(terms)
+
+
+def step_agreement(env, states: int, horizon: int, max_warmup: int, seed: int) -> dict:
+    snaps, actions, ref_obs, ref_rew, ref_succ, ref_term = reference_trajectories(env, states, horizon, max_warmup, seed)
+    state = jax.jit(jax.vmap(env.state_from_arrays))(snaps)
+    step = jax.jit(jax.vmap(env.step))
+    blocks = observation_blocks(env)
+    curve, first, mismatch = [], {}, {'reward': 0, 'success': 0, 'terminated': 0}
+    for h in range(horizon):
+        state = step(state, jnp.asarray(actions[:, h], state.obs.dtype))
+        err = np.abs(np.asarray(state.obs, np.float64) - ref_obs[:, h])
+        curve.append({'step': h + 1, 'median_max_err': float(np.median(err.max(1))), 'max_err': float(err.max())})
+        if h == 0:
+            first = {name: float(err[:, sl].max()) for name, sl in blocks.items()}
+            mismatch['reward'] = int((np.asarray(state.reward) != ref_rew[:, 0]).sum())
+            mismatch['success'] = int((np.asarray(state.success) != ref_succ[:, 0]).sum())
+            mismatch['terminated'] = int((np.asarray(state.terminated) != ref_term[:, 0]).sum())
+    return {'states': states, 'one_step_max_abs_err': first, 'one_step_mismatches': mismatch, 'open_loop': curve}
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument('env_id')
+    p.add_argument('--resets', type=int, default=200)
+    p.add_argument('--states', type=int, default=128, help='copied states for one-step and open-loop agreement')
+    p.add_argument('--horizon', type=int, default=20)
+    p.add_argument('--max-warmup', type=int, default=50, help='random OGBench steps before a state is copied')
+    p.add_argument('--impl', default='jax', choices=['jax', 'warp'])
+    p.add_argument('--precision', default='float64', choices=['float32', 'float64'])
+    p.add_argument('--seed', type=int, default=0)
+    p.add_argument('--json', help='write the result here too')
+    args = p.parse_args(argv)
+    with jax.enable_x64(args.precision == 'float64'):
+        return _run(args)
+
+
+def _run(args) -> int:
+    try:
+        env = registry.make(args.env_id, impl=args.impl)
+    except registry.UnknownEnvError as e:
+        print(f'error: {e}', file=sys.stderr)
+        return 2
+    out = {'env_id': args.env_id, 'impl': args.impl, 'platform': jax.default_backend(),
+           'device': str(jax.devices()[0].device_kind), 'dtype': str(jnp.zeros(()).dtype)}
+    t0 = time.perf_counter()
+    out['reset'] = reset_statistics(env, args.resets, args.seed)
+    out['reset_s'] = round(time.perf_counter() - t0, 1)
+    print('reset:', {k: v for k, v in out['reset'].items() if k != 'per_component'}, flush=True)
+    t0 = time.perf_counter()
+    out['step'] = step_agreement(env, args.states, args.horizon, args.max_warmup, args.seed + 10_000)
+    out['step_s'] = round(time.perf_counter() - t0, 1)
+    print('one step:', out['step']['one_step_max_abs_err'], out['step']['one_step_mismatches'], flush=True)
+    print('open loop:', [(c['step'], f"{c['median_max_err']:.2g}", f"{c['max_err']:.2g}") for c in out['step']['open_loop']])
+    if args.json:
+        with open(args.json, 'w') as f:
+            json.dump(out, f)
+    print(json.dumps({k: v for k, v in out.items() if k != 'reset'}))
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -1,0 +1,60 @@
+"""OGBench singletask ids -> MJX environments.
+
+`make(env_id)` builds the port of one OGBench singletask environment; `known_env_ids()` lists what has a
+port. Ids follow OGBench: `<dataset>-singletask-task<N>-v0`, or without `-task<N>` for OGBench's default
+task of that dataset.
+"""
+
+from __future__ import annotations
+
+import re
+
+_ID = re.compile(r'^(?P<dataset>[a-z0-9-]+?)-singletask(?:-task(?P<task>[1-5]))?-(?P<version>v\d+)$')
+NUM_TASKS = 5
+
+
+def _cube(env_id, **kwargs):
+    from envs.cube import CubeMjx
+
+    return CubeMjx(env_id, **kwargs)
+
+
+# dataset name (without version) -> constructor. Scene and the locomotion families join as they land.
+PORTS = {
+    'cube-single-play': _cube,
+    'cube-double-play': _cube,
+}
+
+
+class UnknownEnvError(ValueError):
+    pass
+
+
+def known_env_ids() -> list[str]:
+    ids = []
+    for dataset in PORTS:
+        ids.append(f'{dataset}-singletask-v0')
+        ids.extend(f'{dataset}-singletask-task{t}-v0' for t in range(1, NUM_TASKS + 1))
+    return ids
+
+
+def _dataset(env_id: str) -> str | None:
+    m = _ID.match(env_id)
+    if m is None or m['version'] != 'v0':
+        return None
+    return m['dataset'] if m['dataset'] in PORTS else None
+
+
+def has_port(env_id: str) -> bool:
+    return _dataset(env_id) is not None
+
+
+def make(env_id: str, **kwargs):
+    """The MJX port of `env_id` (kwargs: impl='jax'|'warp', success_timing='pre'|'post')."""
+    dataset = _dataset(env_id)
+    if dataset is None:
+        raise UnknownEnvError(
+            f'no MJX port of {env_id!r}. Environments with a port: ' + ', '.join(known_env_ids())
+            + '. Evaluate others with the CPU reference backend (--eval-backend cpu).'
+        )
+    return PORTS[dataset](env_id, **kwargs)

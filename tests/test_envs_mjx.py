@@ -1,0 +1,85 @@
+"""MJX ports: registry, the mjx evaluation backend, and OGBench's success/termination timing (CPU)."""
+
+import numpy as np
+import pytest
+
+from envs import registry
+
+
+def test_registry_lists_ports_and_rejects_unknown_ids():
+    ids = registry.known_env_ids()
+    assert 'cube-single-play-singletask-task2-v0' in ids and 'cube-double-play-singletask-v0' in ids
+    assert registry.has_port('cube-single-play-singletask-task5-v0')
+    assert not registry.has_port('cube-single-play-singletask-task6-v0')
+    assert not registry.has_port('antmaze-large-navigate-singletask-task1-v0')  # not ported yet
+    with pytest.raises(registry.UnknownEnvError, match='cube-single-play-singletask-task1-v0'):
+        registry.make('cube-triple-play-singletask-task1-v0')
+
+
+def test_resolve_backend():
+    from vgfm_mjx.evaluation import make_backend, resolve_backend
+
+    assert resolve_backend('cpu', 'cube-single-play-singletask-task2-v0') == 'cpu'
+    assert resolve_backend('auto', 'cube-single-play-singletask-task2-v0') == 'cpu'  # no GPU here
+    assert resolve_backend('auto', 'antmaze-large-navigate-singletask-v0') == 'cpu'
+    with pytest.raises(ValueError, match='unknown eval backend'):
+        resolve_backend('gpu', 'cube-single-play-singletask-task2-v0')
+    with pytest.raises(ValueError, match='no MJX port'):
+        make_backend('mjx', ['antmaze-large-navigate-singletask-task1-v0'], 1)
+
+
+@pytest.fixture(scope='module')
+def cube_env():
+    from envs.cube import CubeMjx
+
+    return CubeMjx('cube-single-play-singletask-task2-v0')
+
+
+def test_success_timing_matches_ogbench_with_cube_on_goal(cube_env):
+    """Cube put on its goal by hand: OGBench (>= 1.2, 'pre' timing) reports success one step late and then
+    terminates; the MJX env must report the same reward/success/termination on each step."""
+    import jax
+    import jax.numpy as jnp
+    import mujoco
+
+    env, ref = cube_env, cube_env.reference
+    u = ref.unwrapped
+    ref.reset(seed=5)
+    adr = env.cube_qpos[0]
+    u._data.qpos[adr:adr + 3] = u._data.mocap_pos[env.target_mocap[0]]
+    u._data.qvel[:] = 0
+    mujoco.mj_forward(u._model, u._data)
+    state = jax.jit(env.state_from_arrays)(env.reference_arrays(ref))
+    step = jax.jit(env.step)
+    timeline = []
+    for _ in range(3):
+        state = step(state, jnp.zeros(5))
+        _, reward, terminated, _, info = ref.step(np.zeros(5))
+        assert float(state.reward) == reward
+        assert bool(state.success) == info['success'] and bool(state.terminated) == terminated
+        timeline.append(bool(info['success']))
+        if terminated:
+            break
+    assert terminated and bool(state.done)
+    assert timeline == [False, True]  # 'pre': the first step still reports the cached (reset) success
+
+
+def test_mjx_backend_rolls_out_members_and_flow_steps(cube_env):
+    """Two members on different tasks, two T values, one jitted rollout (shortened time limit)."""
+    import jax
+
+    from vgfm_mjx.agents.vgfm import VGFM, VGFMConfig
+    from vgfm_mjx.evaluation import episode_seeds, evaluate
+    from vgfm_mjx.evaluation.mjx import MJXBackend
+
+    backend = MJXBackend(['cube-single-play-singletask-task2-v0', 'cube-single-play-singletask-task4-v0'], 2,
+                         max_steps=2)
+    assert backend.task_index.tolist() == [1, 3]
+    agent = VGFM(VGFMConfig(hidden_dims=(16,)), cube_env.observation_size, 5)
+    params = jax.vmap(lambda k: agent.init(k, 1.0, 1).actor_params)(jax.random.split(jax.random.PRNGKey(0), 2))
+    seeds = episode_seeds([0, 1], 2, eval_round=0)
+    res = evaluate(backend, agent, params, [1, 2], jax.random.PRNGKey(0), seeds)
+    assert set(res) == {1, 2}
+    for r in res.values():
+        assert r['success'].shape == (2, 2) and r['length'].shape == (2, 2)
+        assert (r['length'] == 2).all() and (r['success'] == 0).all()

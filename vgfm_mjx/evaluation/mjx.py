@@ -1,0 +1,118 @@
+"""MJX backend: every episode of every member (and every T) in one jitted rollout on the accelerator.
+
+Resets are `vmap`-ped over (T values x members x episodes), the time limit is one `lax.scan`, the policy
+(Alg. 2 for each T) is sampled inside the same jit, and finished episodes are frozen (their state, success
+and length stop changing). Success is OGBench's `info['success']` of an episode's last step, as in the CPU
+reference backend. Environments come from `envs.registry` (OGBench's own models; see docs/parity.md).
+
+Physics runs in float64 by default (JAX's x64 mode, scoped to this backend; the policy stays float32). In
+float32, MJX-JAX's constraint solver is fragile on the Robotiq gripper's equality constraints: from some
+states a 25-substep control step diverges from OGBench by tens of rad/s (docs/parity.md). `precision=
+'float32'` is available for speed studies.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import re
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+_TASK = re.compile(r'-task(\d)-')
+
+
+class MJXBackend:
+    name = 'mjx'
+
+    def __init__(self, env_ids: list[str], episodes: int, impl: str = 'jax', max_steps: int | None = None,
+                 precision: str = 'float64'):
+        """env_ids: one OGBench singletask id per member (one dataset); `max_steps` shortens the time limit
+        (tests only; results then differ from OGBench's protocol)."""
+        from envs import registry
+
+        if precision not in ('float32', 'float64'):
+            raise ValueError(f"precision must be 'float32' or 'float64', got {precision!r}")
+        self.precision = precision
+        with self._precision():
+            self.env = registry.make(env_ids[0], impl=impl)
+        own = {env_ids[0]: self.env.task_id}
+        for env_id in set(env_ids) - set(own):
+            if not registry.has_port(env_id):
+                registry.make(env_id)  # raises the error that lists the ports
+            m = _TASK.search(env_id)
+            own[env_id] = int(m.group(1)) if m else registry.make(env_id, impl=impl).task_id
+        self.task_index = np.asarray([own[e] - 1 for e in env_ids], np.int32)
+        self.num_members = len(env_ids)
+        self.episodes = episodes
+        self.max_episode_steps = int(max_steps or self.env.max_episode_steps)
+        self._compiled = {}
+        self.last_compile_s = 0.0  # compile time of the last run_many (0 when it reused a program)
+
+    def _precision(self):
+        """x64 for the env's model, tracing and execution (the model must be uploaded in the same mode)."""
+        return jax.enable_x64(True) if self.precision == 'float64' else contextlib.nullcontext()
+
+    def _rollout(self, policies: tuple):
+        """jit of the whole evaluation for a tuple of member policies (one per T)."""
+        env, steps = self.env, self.max_episode_steps
+        num_t = len(policies)
+
+        def reset(keys, tasks):  # keys (M, E, 2), tasks (M,)
+            return jax.vmap(lambda k, t: jax.vmap(lambda kk: env.reset_task(kk, t))(k))(keys, tasks)
+
+        def rollout(actor_params, reset_keys, tasks, key):
+            first = reset(reset_keys, tasks)
+            states = jax.tree.map(lambda x: jnp.broadcast_to(x, (num_t,) + x.shape), first)  # same starts per T
+            shape = (num_t, self.num_members, self.episodes)
+
+            def body(carry, step_key):
+                states, active, success, length = carry
+                keys = jax.random.split(step_key, num_t * self.num_members).reshape(num_t, self.num_members, -1)
+                obs = states.obs.astype(jnp.float32)  # the policy sees what the CPU backend gives it
+                actions = jnp.stack([pol(actor_params, obs[i], keys[i]) for i, pol in enumerate(policies)])
+                actions = jnp.clip(actions, -1.0, 1.0)  # OGBench's evaluation clips actions too
+                new = jax.vmap(jax.vmap(jax.vmap(env.step)))(states, actions.astype(states.obs.dtype))
+
+                def keep(n, o):
+                    mask = active.reshape(active.shape + (1,) * (n.ndim - active.ndim))
+                    return jnp.where(mask, n, o)
+
+                states = jax.tree.map(keep, new, states)
+                success = jnp.where(active, new.success, success)
+                length = length + active
+                active = active & ~new.done
+                return (states, active, success, length), None
+
+            init = (states, jnp.ones(shape, bool), jnp.zeros(shape, bool), jnp.zeros(shape, jnp.int32))
+            (_, _, success, length), _ = jax.lax.scan(body, init, jax.random.split(key, steps))
+            return success.astype(jnp.float32), length
+
+        return rollout
+
+    def run_many(self, policies, actor_params, episode_seeds: np.ndarray, key) -> list[dict]:
+        """Roll out every episode once per policy; the same initial states for every policy.
+
+        policies: functions (actor_params, obs (M, E, D), keys (M, 2)) -> actions (M, E, A).
+        episode_seeds: (M, E) ints; episode (m, e) resets from PRNGKey(seed). Returns one dict per policy
+        with success (M, E) and length (M, E).
+        """
+        policies = tuple(policies)
+        with self._precision():
+            seeds = np.asarray(episode_seeds, np.int64).astype(np.uint32)
+            reset_keys = jax.vmap(jax.vmap(jax.random.PRNGKey))(jnp.asarray(seeds))
+            args = (actor_params, reset_keys, jnp.asarray(self.task_index), key)
+            if policies not in self._compiled:  # compiled ahead of time, so its cost is known apart
+                t0 = time.perf_counter()
+                self._compiled[policies] = jax.jit(self._rollout(policies)).lower(*args).compile()
+                self.last_compile_s = time.perf_counter() - t0
+            else:
+                self.last_compile_s = 0.0
+            success, length = self._compiled[policies](*args)
+            success, length = np.asarray(success), np.asarray(length)
+        return [{'success': success[i], 'length': length[i]} for i in range(len(policies))]
+
+    def close(self) -> None:
+        self._compiled.clear()
