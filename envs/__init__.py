@@ -1,7 +1,7 @@
-"""MJX ports of OGBench environments (work in progress; see docs/parity.md).
+"""MJX ports of OGBench environments (see docs/parity.md for what agrees with OGBench, and how well).
 
-Stands on its own: nothing here imports vgfm_mjx. Present so far: the functional interface
-(`envs.interface`), OGBench's IK controller in JAX (`envs.controllers`), the shared manipulation
-machinery (`envs.manipspace`) and the cube family (`envs.cube`). Not yet registered as an evaluation
-backend: one-step parity with OGBench does not hold yet (docs/parity.md).
+Stands on its own: nothing here imports vgfm_mjx. `envs.registry.make(env_id)` builds a port;
+`envs.interface` is the functional interface (`reset(key)`, `step(state, action)`), `envs.controllers`
+OGBench's IK controller in JAX, `envs.physics` C MuJoCo's implicitfast step, `envs.manipspace` the shared
+manipulation machinery, `envs.cube` the cube family, and `envs.parity` the parity measurements.
 """
