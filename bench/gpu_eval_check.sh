@@ -9,7 +9,7 @@ export PYTHONPATH=$PWD:/tmp/site MUJOCO_GL=disable PYTHONUNBUFFERED=1  # no EGL 
 nvidia-smi --query-gpu=name,driver_version --format=csv,noheader
 E=cube-single-play-singletask-task2-v0
 timeout ${BENCH_TIMEOUT:-330} python3 bench/eval_throughput.py --env $E --seeds 8 --episodes 50 --flow-steps 1 2 5 10 \
-  --backends mjx sequential cpu --sequential-episodes 8 --json $OUT/eval_throughput.jsonl 2>&1 \
+  --backends ${BACKENDS:-mjx sequential cpu} --sequential-episodes 8 --json $OUT/eval_throughput.jsonl 2>&1 \
   | grep -v -i -E "warn|warp" | tee $OUT/eval_throughput.log | tail -8
 timeout ${PARITY_TIMEOUT:-200} python3 -m envs.parity $E --resets 200 --states 256 --horizon 10 \
   --json $OUT/parity_float64.json 2>&1 | grep -v -i -E "warn|warp" | tee $OUT/parity.log | tail -4
