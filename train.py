@@ -33,7 +33,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument('--eval-interval', type=int, help='steps between evaluations and checkpoints (default 100_000)')
     p.add_argument('--eval-episodes', type=int, help='episodes per member per evaluation (default 50; 0 skips evaluation)')
     p.add_argument('--eval-backend', choices=['auto', 'cpu', 'mjx'],
-                   help="evaluation environments (default auto: the MJX port on a GPU where one exists, else OGBench's CPU envs)")
+                   help="evaluation environments (default auto: the MJX port on a GPU once its parity is measured, else OGBench's CPU envs)")
     p.add_argument('--eval-workers', type=int, help='processes for the cpu backend (default: all cores)')
     p.add_argument('--flow-steps', type=int, help="T, Euler steps at evaluation (default: the group's preset)")
     p.add_argument('--target-flow-steps', type=int, help='T for the TD-target actions (default: = --flow-steps)')

@@ -30,6 +30,11 @@ class UnknownEnvError(ValueError):
     pass
 
 
+# Ports whose GPU speed and closed-loop success parity are measured (docs/parity.md); only these are the
+# default evaluation backend ('auto'). Empty until those figures exist.
+DEFAULT_READY: set[str] = set()
+
+
 def known_env_ids() -> list[str]:
     ids = []
     for dataset in PORTS:
@@ -47,6 +52,11 @@ def _dataset(env_id: str) -> str | None:
 
 def has_port(env_id: str) -> bool:
     return _dataset(env_id) is not None
+
+
+def default_ready(env_id: str) -> bool:
+    """Whether 'auto' should evaluate `env_id` in MJX (a port with measured speed and success parity)."""
+    return _dataset(env_id) in DEFAULT_READY
 
 
 def make(env_id: str, **kwargs):

@@ -83,3 +83,16 @@ def test_mjx_backend_rolls_out_members_and_flow_steps(cube_env):
     for r in res.values():
         assert r['success'].shape == (2, 2) and r['length'].shape == (2, 2)
         assert (r['length'] == 2).all() and (r['success'] == 0).all()
+
+
+def test_auto_uses_mjx_only_for_default_ready_ports_on_a_gpu(monkeypatch):
+    import jax
+
+    from vgfm_mjx.evaluation import resolve_backend
+
+    env_id = 'cube-single-play-singletask-task2-v0'
+    monkeypatch.setattr(jax, 'default_backend', lambda: 'gpu')
+    assert resolve_backend('auto', env_id) == 'cpu'  # a port, but its parity is not measured yet
+    monkeypatch.setattr(registry, 'DEFAULT_READY', {'cube-single-play'})
+    assert resolve_backend('auto', env_id) == 'mjx'
+    assert resolve_backend('auto', 'antmaze-large-navigate-singletask-v0') == 'cpu'

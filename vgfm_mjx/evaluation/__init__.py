@@ -18,14 +18,15 @@ BACKENDS = ('auto', 'cpu', 'mjx')
 
 
 def resolve_backend(name: str, env_id: str) -> str:
-    """'auto' -> 'mjx' when the environment has an MJX port and JAX runs on a GPU, else 'cpu'."""
+    """'auto' -> 'mjx' when JAX runs on a GPU and the environment's MJX port is default-ready (its GPU speed
+    and closed-loop success parity are measured; envs.registry.DEFAULT_READY), else 'cpu'."""
     if name not in BACKENDS:
         raise ValueError(f'unknown eval backend {name!r}; choose one of {BACKENDS}')
     if name != 'auto':
         return name
     from envs import registry
 
-    return 'mjx' if registry.has_port(env_id) and jax.default_backend() == 'gpu' else 'cpu'
+    return 'mjx' if registry.default_ready(env_id) and jax.default_backend() == 'gpu' else 'cpu'
 
 
 def make_backend(name: str, env_ids: list[str], episodes: int, workers: int | None = None):
