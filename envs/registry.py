@@ -50,6 +50,12 @@ def _dataset(env_id: str) -> str | None:
     return m['dataset'] if m['dataset'] in PORTS else None
 
 
+def task_number(env_id: str) -> int | None:
+    """N of `-taskN` in an OGBench singletask id; None for the alias without it (OGBench's default task)."""
+    m = _ID.match(env_id)
+    return int(m['task']) if m and m['task'] else None
+
+
 def has_port(env_id: str) -> bool:
     return _dataset(env_id) is not None
 

@@ -96,3 +96,8 @@ def test_auto_uses_mjx_only_for_default_ready_ports_on_a_gpu(monkeypatch):
     monkeypatch.setattr(registry, 'DEFAULT_READY', {'cube-single-play'})
     assert resolve_backend('auto', env_id) == 'mjx'
     assert resolve_backend('auto', 'antmaze-large-navigate-singletask-v0') == 'cpu'
+
+
+def test_task_number():
+    assert registry.task_number('cube-double-play-singletask-task3-v0') == 3
+    assert registry.task_number('cube-double-play-singletask-v0') is None

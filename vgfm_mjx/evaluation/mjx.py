@@ -6,23 +6,20 @@ and length stop changing). Success is OGBench's `info['success']` of an episode'
 reference backend. Environments come from `envs.registry` (OGBench's own models; see docs/parity.md).
 
 Physics runs in float64 by default (JAX's x64 mode, scoped to this backend; the policy stays float32). In
-float32, MJX-JAX's constraint solver is fragile on the Robotiq gripper's equality constraints: from some
-states a 25-substep control step diverges from OGBench by tens of rad/s (docs/parity.md). `precision=
+float32, MJX-JAX's constraint solver is fragile on this model (likely the Robotiq gripper's equality
+constraints): from some states a 25-substep control step diverges from OGBench by tens of rad/s
+(docs/parity.md). `precision=
 'float32'` is available for speed studies.
 """
 
 from __future__ import annotations
 
 import contextlib
-import re
 import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-
-_TASK = re.compile(r'-task(\d)-')
-
 
 class MJXBackend:
     name = 'mjx'
@@ -42,8 +39,7 @@ class MJXBackend:
         for env_id in set(env_ids) - set(own):
             if not registry.has_port(env_id):
                 registry.make(env_id)  # raises the error that lists the ports
-            m = _TASK.search(env_id)
-            own[env_id] = int(m.group(1)) if m else registry.make(env_id, impl=impl).task_id
+            own[env_id] = registry.task_number(env_id) or registry.make(env_id, impl=impl).task_id
         self.task_index = np.asarray([own[e] - 1 for e in env_ids], np.int32)
         self.num_members = len(env_ids)
         self.episodes = episodes
