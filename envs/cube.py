@@ -32,7 +32,6 @@ class CubeMjx(ManipSpaceMjx):
         # All tasks of the dataset, so members evaluating different tasks share one vmap (reset_task).
         self.task_init_xyzs = np.stack([np.asarray(t['init_xyzs']) for t in u.task_infos])
         self.task_goal_xyzs = np.stack([np.asarray(t['goal_xyzs']) for t in u.task_infos])
-        self.num_tasks = len(u.task_infos)
         m = u._model
         self.cube_qpos = np.asarray([m.jnt_qposadr[m.joint(f'object_joint_{i}').id] for i in range(self.num_cubes)])
         self.target_mocap = np.asarray(u._cube_target_mocap_ids)

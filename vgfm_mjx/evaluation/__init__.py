@@ -35,15 +35,7 @@ def make_backend(name: str, env_ids: list[str], episodes: int, workers: int | No
         from vgfm_mjx.evaluation.cpu import CPUBackend
 
         return CPUBackend(env_ids, episodes, workers=workers)
-    from envs import registry
-
-    for env_id in set(env_ids):
-        if not registry.has_port(env_id):
-            raise ValueError(
-                f'eval backend mjx: {env_id!r} has no MJX port yet (ports: {", ".join(registry.known_env_ids())}); '
-                'use --eval-backend cpu'
-            )
-    from vgfm_mjx.evaluation.mjx import MJXBackend
+    from vgfm_mjx.evaluation.mjx import MJXBackend  # raises envs.registry.UnknownEnvError for ids without a port
 
     return MJXBackend(env_ids, episodes)
 

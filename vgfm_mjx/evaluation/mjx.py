@@ -33,12 +33,13 @@ class MJXBackend:
         if precision not in ('float32', 'float64'):
             raise ValueError(f"precision must be 'float32' or 'float64', got {precision!r}")
         self.precision = precision
+        for env_id in dict.fromkeys(env_ids):  # fail before building anything
+            if not registry.has_port(env_id):
+                registry.make(env_id)  # raises UnknownEnvError, which lists the ports
         with self._precision():
             self.env = registry.make(env_ids[0], impl=impl)
         own = {env_ids[0]: self.env.task_id}
         for env_id in set(env_ids) - set(own):
-            if not registry.has_port(env_id):
-                registry.make(env_id)  # raises the error that lists the ports
             own[env_id] = registry.task_number(env_id) or registry.make(env_id, impl=impl).task_id
         self.task_index = np.asarray([own[e] - 1 for e in env_ids], np.int32)
         self.num_members = len(env_ids)
