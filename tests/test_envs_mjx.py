@@ -65,7 +65,8 @@ def test_success_timing_matches_ogbench_with_cube_on_goal(cube_env):
 
 
 def test_mjx_backend_rolls_out_members_and_flow_steps(cube_env):
-    """Two members on different tasks, two T values, one jitted rollout (shortened time limit)."""
+    """Two members on different tasks, two T values, one jitted rollout (shortened time limit, run in chunks
+    of 2 steps, so the last chunk's padding step must change nothing)."""
     import jax
 
     from vgfm_mjx.agents.vgfm import VGFM, VGFMConfig
@@ -73,7 +74,7 @@ def test_mjx_backend_rolls_out_members_and_flow_steps(cube_env):
     from vgfm_mjx.evaluation.mjx import MJXBackend
 
     backend = MJXBackend(['cube-single-play-singletask-task2-v0', 'cube-single-play-singletask-task4-v0'], 2,
-                         max_steps=2)
+                         max_steps=3, chunk_steps=2, progress=False)
     assert backend.task_index.tolist() == [1, 3]
     agent = VGFM(VGFMConfig(hidden_dims=(16,)), cube_env.observation_size, 5)
     params = jax.vmap(lambda k: agent.init(k, 1.0, 1).actor_params)(jax.random.split(jax.random.PRNGKey(0), 2))
@@ -82,7 +83,7 @@ def test_mjx_backend_rolls_out_members_and_flow_steps(cube_env):
     assert set(res) == {1, 2}
     for r in res.values():
         assert r['success'].shape == (2, 2) and r['length'].shape == (2, 2)
-        assert (r['length'] == 2).all() and (r['success'] == 0).all()
+        assert (r['length'] == 3).all() and (r['success'] == 0).all()
 
 
 def test_auto_uses_mjx_only_for_default_ready_ports_on_a_gpu(monkeypatch):

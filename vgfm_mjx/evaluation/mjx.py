@@ -15,19 +15,22 @@ constraints): from some states a 25-substep control step diverges from OGBench b
 from __future__ import annotations
 
 import contextlib
+import sys
 import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from tqdm.auto import tqdm
 
 class MJXBackend:
     name = 'mjx'
 
     def __init__(self, env_ids: list[str], episodes: int, impl: str = 'jax', max_steps: int | None = None,
-                 precision: str = 'float64'):
+                 precision: str = 'float64', chunk_steps: int = 25, progress: bool = True):
         """env_ids: one OGBench singletask id per member (one dataset); `max_steps` shortens the time limit
-        (tests only; results then differ from OGBench's protocol)."""
+        (tests only; results then differ from OGBench's protocol). `chunk_steps` control steps run per device
+        call (see `_programs`)."""
         from envs import registry
 
         if precision not in ('float32', 'float64'):
@@ -45,6 +48,8 @@ class MJXBackend:
         self.num_members = len(env_ids)
         self.episodes = episodes
         self.max_episode_steps = int(max_steps or self.env.max_episode_steps)
+        self.chunk_steps = max(1, min(int(chunk_steps), self.max_episode_steps))
+        self.progress = progress
         self._compiled = {}
         self.last_compile_s = 0.0  # compile time of the last run_many (0 when it reused a program)
 
@@ -52,63 +57,82 @@ class MJXBackend:
         """x64 for the env's model, tracing and execution (the model must be uploaded in the same mode)."""
         return jax.enable_x64(True) if self.precision == 'float64' else contextlib.nullcontext()
 
-    def _rollout(self, policies: tuple):
-        """jit of the whole evaluation for a tuple of member policies (one per T)."""
-        env, steps = self.env, self.max_episode_steps
-        num_t = len(policies)
+    def _programs(self, policies: tuple):
+        """(start, chunk): `start` resets every episode; `chunk` advances all of them `self.chunk_steps` control
+        steps in one `lax.scan`. The host calls `chunk` until every episode has ended or the time limit is
+        reached: that is one device sync per chunk, a progress bar, and no work once all episodes are done
+        (with a policy that reaches goals, most of the time limit)."""
+        env, limit = self.env, self.max_episode_steps
+        num_t, shape = len(policies), (len(policies), self.num_members, self.episodes)
 
-        def reset(keys, tasks):  # keys (M, E, 2), tasks (M,)
-            return jax.vmap(lambda k, t: jax.vmap(lambda kk: env.reset_task(kk, t))(k))(keys, tasks)
-
-        def rollout(actor_params, reset_keys, tasks, key):
-            first = reset(reset_keys, tasks)
+        def start(reset_keys, tasks):  # keys (M, E, 2), tasks (M,)
+            first = jax.vmap(lambda k, t: jax.vmap(lambda kk: env.reset_task(kk, t))(k))(reset_keys, tasks)
             states = jax.tree.map(lambda x: jnp.broadcast_to(x, (num_t,) + x.shape), first)  # same starts per T
-            shape = (num_t, self.num_members, self.episodes)
+            return states, jnp.ones(shape, bool), jnp.zeros(shape, bool), jnp.zeros(shape, jnp.int32)
 
-            def body(carry, step_key):
-                states, active, success, length = carry
-                keys = jax.random.split(step_key, num_t * self.num_members).reshape(num_t, self.num_members, -1)
-                obs = states.obs.astype(jnp.float32)  # the policy sees what the CPU backend gives it
-                actions = jnp.stack([pol(actor_params, obs[i], keys[i]) for i, pol in enumerate(policies)])
-                actions = jnp.clip(actions, -1.0, 1.0)  # OGBench's evaluation clips actions too
-                new = jax.vmap(jax.vmap(jax.vmap(env.step)))(states, actions.astype(states.obs.dtype))
+        def body(actor_params, carry, xs):
+            states, active, success, length = carry
+            step_key, t = xs
+            active = active & (t < limit)  # steps past the limit (the last chunk's padding) change nothing
+            keys = jax.random.split(step_key, num_t * self.num_members).reshape(num_t, self.num_members, -1)
+            obs = states.obs.astype(jnp.float32)  # the policy sees what the CPU backend gives it
+            actions = jnp.stack([pol(actor_params, obs[i], keys[i]) for i, pol in enumerate(policies)])
+            actions = jnp.clip(actions, -1.0, 1.0)  # OGBench's evaluation clips actions too
+            new = jax.vmap(jax.vmap(jax.vmap(env.step)))(states, actions.astype(states.obs.dtype))
 
-                def keep(n, o):
-                    mask = active.reshape(active.shape + (1,) * (n.ndim - active.ndim))
-                    return jnp.where(mask, n, o)
+            def keep(n, o):  # finished episodes are frozen
+                mask = active.reshape(active.shape + (1,) * (n.ndim - active.ndim))
+                return jnp.where(mask, n, o)
 
-                states = jax.tree.map(keep, new, states)
-                success = jnp.where(active, new.success, success)
-                length = length + active
-                active = active & ~new.done
-                return (states, active, success, length), None
+            states = jax.tree.map(keep, new, states)
+            success = jnp.where(active, new.success, success)
+            length = length + active
+            active = active & ~new.done
+            return (states, active, success, length), None
 
-            init = (states, jnp.ones(shape, bool), jnp.zeros(shape, bool), jnp.zeros(shape, jnp.int32))
-            (_, _, success, length), _ = jax.lax.scan(body, init, jax.random.split(key, steps))
-            return success.astype(jnp.float32), length
+        def chunk(actor_params, carry, step_keys, first_step):
+            ts = first_step + jnp.arange(step_keys.shape[0])
+            return jax.lax.scan(lambda c, xs: body(actor_params, c, xs), carry, (step_keys, ts))[0]
 
-        return rollout
+        donate = () if jax.default_backend() == 'cpu' else (1,)  # the CPU cannot reuse donated buffers
+        return jax.jit(start), jax.jit(chunk, donate_argnums=donate)
 
     def run_many(self, policies, actor_params, episode_seeds: np.ndarray, key) -> list[dict]:
         """Roll out every episode once per policy; the same initial states for every policy.
 
         policies: functions (actor_params, obs (M, E, D), keys (M, 2)) -> actions (M, E, A).
         episode_seeds: (M, E) ints; episode (m, e) resets from PRNGKey(seed). Returns one dict per policy
-        with success (M, E) and length (M, E).
+        with success (M, E) and length (M, E). Results do not depend on `chunk_steps`.
         """
         policies = tuple(policies)
+        n_chunks = -(-self.max_episode_steps // self.chunk_steps)
         with self._precision():
             seeds = np.asarray(episode_seeds, np.int64).astype(np.uint32)
             reset_keys = jax.vmap(jax.vmap(jax.random.PRNGKey))(jnp.asarray(seeds))
-            args = (actor_params, reset_keys, jnp.asarray(self.task_index), key)
+            tasks = jnp.asarray(self.task_index)
+            step_keys = jax.random.split(key, n_chunks * self.chunk_steps).reshape(n_chunks, self.chunk_steps, -1)
             if policies not in self._compiled:  # compiled ahead of time, so its cost is known apart
                 t0 = time.perf_counter()
-                self._compiled[policies] = jax.jit(self._rollout(policies)).lower(*args).compile()
+                start, chunk = self._programs(policies)
+                carry_shape = jax.eval_shape(start, reset_keys, tasks)
+                start = start.lower(reset_keys, tasks).compile()
+                chunk = chunk.lower(actor_params, carry_shape, step_keys[0], jnp.int32(0)).compile()
+                self._compiled[policies] = (start, chunk)
                 self.last_compile_s = time.perf_counter() - t0
             else:
                 self.last_compile_s = 0.0
-            success, length = self._compiled[policies](*args)
-            success, length = np.asarray(success), np.asarray(length)
+            start, chunk = self._compiled[policies]
+            carry = start(reset_keys, tasks)
+            total = int(np.prod(carry[1].shape))
+            with tqdm(total=total, unit='episode', desc=f'mjx eval ({len(policies)} T x {total // len(policies)})',
+                      disable=not self.progress, file=sys.stderr, leave=False) as bar:
+                for c in range(n_chunks):
+                    carry = chunk(actor_params, carry, step_keys[c], jnp.int32(c * self.chunk_steps))
+                    remaining = int(carry[1].sum())  # the one sync per chunk
+                    bar.update(total - remaining - bar.n)
+                    if remaining == 0:
+                        break
+            success, length = np.asarray(carry[2]).astype(np.float32), np.asarray(carry[3])
         return [{'success': success[i], 'length': length[i]} for i in range(len(policies))]
 
     def close(self) -> None:
