@@ -10,7 +10,11 @@
 3. Open-loop agreement: from those states, the same random action sequence for `horizon` steps; the median
    and max over states of the observation error after each step (contacts make this diverge eventually).
 
-Closed-loop success parity (4) compares evaluation backends with a trained policy: `eval.py --eval-backend`.
+4. Closed-loop success (--closed-loop N): OGBench's plan oracle (envs.oracles), driven from observations,
+   runs N episodes of every task of the dataset in OGBench's CPU env (the reference backend) and in the
+   MJX port (the mjx backend's host-policy rollout); per task the success rates, their difference in
+   standard errors, and the mean episode lengths. With a trained policy: `eval.py --eval-backend cpu|mjx`.
+--resets 0 / --states 0 skip parts 1 / 2-3.
 --precision float64 (default) runs the MJX env in JAX's x64 mode, as the mjx evaluation backend does;
 float32 shows the solver fragility described in docs/parity.md. Prints a JSON line last.
 """
@@ -99,6 +103,49 @@ def step_agreement(env, states: int, horizon: int, max_warmup: int, seed: int) -
     return {'states': states, 'one_step_max_abs_err': first, 'one_step_mismatches': mismatch, 'open_loop': curve}
 
 
+def closed_loop_success(env_id: str, episodes: int, seed: int, workers: int | None = None,
+                        noise: float | None = None) -> dict:
+    """Part 4 with OGBench's plan oracle, every task of env_id's dataset, both backends."""
+    from envs.oracles import NOISE, CubeOraclePolicy
+    from vgfm_mjx.evaluation import episode_seeds
+    from vgfm_mjx.evaluation.cpu import CPUBackend
+    from vgfm_mjx.evaluation.mjx import MJXBackend
+
+    base = env_id.replace(f'-task{registry.task_number(env_id)}', '') if registry.task_number(env_id) else env_id
+    env_ids = [base.replace('-singletask-', f'-singletask-task{t}-') for t in range(1, registry.NUM_TASKS + 1)]
+    noise = NOISE if noise is None else noise
+    seeds = episode_seeds(list(range(len(env_ids))), episodes, eval_round=seed)
+    mjx_backend = MJXBackend(env_ids, episodes, progress=False)
+    env = mjx_backend.env
+    goals = env.task_goal_xyzs[mjx_backend.task_index]
+    out = {'policy': f'OGBench CubePlanOracle from observations, noise {noise}', 'episodes_per_task': episodes}
+    results, times = {}, {}
+    for name in ('cpu', 'mjx'):
+        t0 = time.perf_counter()
+        backend = CPUBackend(env_ids, episodes, workers=workers) if name == 'cpu' else mjx_backend
+        try:
+            policy = CubeOraclePolicy(env.reference, goals, episodes, noise=noise, seed=seed + (name == 'mjx'))
+            results[name] = backend.run(policy, seeds, jax.random.PRNGKey(seed))
+        finally:
+            if name == 'cpu':
+                backend.close()
+        times[name] = round(time.perf_counter() - t0, 1)
+    rows = []
+    for m, env_id_m in enumerate(env_ids):
+        sc, sm = results['cpu']['success'][m], results['mjx']['success'][m]
+        lc, lm = results['cpu']['length'][m].astype(float), results['mjx']['length'][m].astype(float)
+        pc, pm = float(sc.mean()), float(sm.mean())
+        se = float(np.sqrt(pc * (1 - pc) / episodes + pm * (1 - pm) / episodes))
+        z = (pm - pc) / se if se > 0 else 0.0
+        se_len = float(np.sqrt(lc.var(ddof=1) / episodes + lm.var(ddof=1) / episodes))
+        rows.append({'env_id': env_id_m, 'cpu_success': pc, 'mjx_success': pm, 'se_diff': se, 'z': float(z),
+                     'within_2se': bool(abs(pm - pc) <= 2 * se) if se > 0 else pc == pm,
+                     'cpu_mean_length': float(lc.mean()), 'mjx_mean_length': float(lm.mean()),
+                     'length_z': float((lm.mean() - lc.mean()) / se_len) if se_len > 0 else 0.0})
+    out.update(tasks=rows, seconds=times)
+    return out
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument('env_id')
@@ -108,6 +155,11 @@ def main(argv=None) -> int:
     p.add_argument('--max-warmup', type=int, default=50, help='random OGBench steps before a state is copied')
     p.add_argument('--impl', default='jax', choices=['jax', 'warp'])
     p.add_argument('--precision', default='float64', choices=['float32', 'float64'])
+    p.add_argument('--closed-loop', type=int, default=0, metavar='N',
+                   help='episodes per task of closed-loop success parity with the plan oracle (0: skip)')
+    p.add_argument('--oracle-noise', type=float, nargs='+', default=[0.1],
+                   help="plan-oracle noise levels for --closed-loop (OGBench's data collection: 0.1)")
+    p.add_argument('--workers', type=int, help='CPU reference workers for --closed-loop')
     p.add_argument('--seed', type=int, default=0)
     p.add_argument('--json', help='write the result here too')
     args = p.parse_args(argv)
@@ -123,15 +175,28 @@ def _run(args) -> int:
         return 2
     out = {'env_id': args.env_id, 'impl': args.impl, 'platform': jax.default_backend(),
            'device': str(jax.devices()[0].device_kind), 'dtype': str(jnp.zeros(()).dtype)}
-    t0 = time.perf_counter()
-    out['reset'] = reset_statistics(env, args.resets, args.seed)
-    out['reset_s'] = round(time.perf_counter() - t0, 1)
-    print('reset:', {k: v for k, v in out['reset'].items() if k != 'per_component'}, flush=True)
-    t0 = time.perf_counter()
-    out['step'] = step_agreement(env, args.states, args.horizon, args.max_warmup, args.seed + 10_000)
-    out['step_s'] = round(time.perf_counter() - t0, 1)
-    print('one step:', out['step']['one_step_max_abs_err'], out['step']['one_step_mismatches'], flush=True)
-    print('open loop:', [(c['step'], f"{c['median_max_err']:.2g}", f"{c['max_err']:.2g}") for c in out['step']['open_loop']])
+    if args.resets:
+        t0 = time.perf_counter()
+        out['reset'] = reset_statistics(env, args.resets, args.seed)
+        out['reset_s'] = round(time.perf_counter() - t0, 1)
+        print('reset:', {k: v for k, v in out['reset'].items() if k != 'per_component'}, flush=True)
+    if args.states:
+        t0 = time.perf_counter()
+        out['step'] = step_agreement(env, args.states, args.horizon, args.max_warmup, args.seed + 10_000)
+        out['step_s'] = round(time.perf_counter() - t0, 1)
+        print('one step:', out['step']['one_step_max_abs_err'], out['step']['one_step_mismatches'], flush=True)
+        print('open loop:', [(c['step'], f"{c['median_max_err']:.2g}", f"{c['max_err']:.2g}")
+                             for c in out['step']['open_loop']])
+    if args.closed_loop:
+        out['closed_loop'] = []
+        for noise in args.oracle_noise:
+            res = closed_loop_success(args.env_id, args.closed_loop, args.seed, args.workers, noise)
+            out['closed_loop'].append(res)
+            print(f"closed loop ({res['policy']}, {args.closed_loop} episodes per task, seconds {res['seconds']}):")
+            print(f"{'task':<40} {'cpu':>6} {'mjx':>6} {'z':>6} {'len cpu':>8} {'len mjx':>8} {'len z':>6}")
+            for r in res['tasks']:
+                print(f"{r['env_id']:<40} {r['cpu_success']:>6.3f} {r['mjx_success']:>6.3f} {r['z']:>6.2f} "
+                      f"{r['cpu_mean_length']:>8.1f} {r['mjx_mean_length']:>8.1f} {r['length_z']:>6.2f}", flush=True)
     if args.json:
         with open(args.json, 'w') as f:
             json.dump(out, f)

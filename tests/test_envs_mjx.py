@@ -102,3 +102,30 @@ def test_auto_uses_mjx_only_for_default_ready_ports_on_a_gpu(monkeypatch):
 def test_task_number():
     assert registry.task_number('cube-double-play-singletask-task3-v0') == 3
     assert registry.task_number('cube-double-play-singletask-v0') is None
+
+
+@pytest.mark.slow
+def test_plan_oracle_solves_cube_single_in_mjx_and_in_ogbench():
+    """OGBench's plan oracle, driven from observations, solves task 2 without plan noise in both the CPU
+    reference and the MJX port, through each backend's host-policy rollout (grasping works in MJX physics)."""
+    import jax
+
+    from envs.oracles import CubeOraclePolicy
+    from vgfm_mjx.evaluation import episode_seeds
+    from vgfm_mjx.evaluation.cpu import CPUBackend
+    from vgfm_mjx.evaluation.mjx import MJXBackend
+
+    ids = ['cube-single-play-singletask-task2-v0']
+    seeds = episode_seeds([0], 1, eval_round=0)
+    mjx_backend = MJXBackend(ids, 1, progress=False)
+    goals = mjx_backend.env.task_goal_xyzs[mjx_backend.task_index]
+    lengths = {}
+    for backend in (CPUBackend(ids, 1, workers=1), mjx_backend):
+        try:
+            res = backend.run(CubeOraclePolicy(mjx_backend.env.reference, goals, 1, noise=0.0),
+                              seeds, jax.random.PRNGKey(0))
+        finally:
+            backend.close()
+        assert res['success'].tolist() == [[1.0]], backend.name
+        lengths[backend.name] = int(res['length'][0, 0])
+    assert 30 < lengths['cpu'] < 120 and abs(lengths['mjx'] - lengths['cpu']) <= 10, lengths

@@ -58,45 +58,70 @@ class MJXBackend:
         """x64 for the env's model, tracing and execution (the model must be uploaded in the same mode)."""
         return jax.enable_x64(True) if self.precision == 'float64' else contextlib.nullcontext()
 
+    def _start(self, num_t: int):
+        """Reset every (member, episode) and repeat the states for `num_t` policies (same starts per T)."""
+        env, shape = self.env, (num_t, self.num_members, self.episodes)
+
+        def start(reset_keys, tasks):  # keys (M, E, 2), tasks (M,)
+            first = jax.vmap(lambda k, t: jax.vmap(lambda kk: env.reset_task(kk, t))(k))(reset_keys, tasks)
+            states = jax.tree.map(lambda x: jnp.broadcast_to(x, (num_t,) + x.shape), first)
+            return states, jnp.ones(shape, bool), jnp.zeros(shape, bool), jnp.zeros(shape, jnp.int32)
+
+        return start
+
+    def _advance(self, carry, actions, t):
+        """One control step of every episode still running at step index t; finished episodes are frozen."""
+        states, active, success, length = carry
+        active = active & (t < self.max_episode_steps)  # steps past the limit (a chunk's padding) change nothing
+        actions = jnp.clip(actions, -1.0, 1.0)  # OGBench's evaluation clips actions too
+        new = jax.vmap(jax.vmap(jax.vmap(self.env.step)))(states, actions.astype(states.obs.dtype))
+
+        def keep(n, o):
+            mask = active.reshape(active.shape + (1,) * (n.ndim - active.ndim))
+            return jnp.where(mask, n, o)
+
+        states = jax.tree.map(keep, new, states)
+        success = jnp.where(active, new.success, success)
+        return states, active & ~new.done, success, length + active
+
     def _programs(self, policies: tuple):
         """(start, chunk): `start` resets every episode; `chunk` advances all of them `self.chunk_steps` control
         steps in one `lax.scan`. The host calls `chunk` until every episode has ended or the time limit is
         reached: that is one device sync per chunk, a progress bar, and no work once all episodes are done
         (with a policy that reaches goals, most of the time limit)."""
-        env, limit = self.env, self.max_episode_steps
-        num_t, shape = len(policies), (len(policies), self.num_members, self.episodes)
-
-        def start(reset_keys, tasks):  # keys (M, E, 2), tasks (M,)
-            first = jax.vmap(lambda k, t: jax.vmap(lambda kk: env.reset_task(kk, t))(k))(reset_keys, tasks)
-            states = jax.tree.map(lambda x: jnp.broadcast_to(x, (num_t,) + x.shape), first)  # same starts per T
-            return states, jnp.ones(shape, bool), jnp.zeros(shape, bool), jnp.zeros(shape, jnp.int32)
+        num_t = len(policies)
 
         def body(actor_params, carry, xs):
-            states, active, success, length = carry
             step_key, t = xs
-            active = active & (t < limit)  # steps past the limit (the last chunk's padding) change nothing
             keys = jax.random.split(step_key, num_t * self.num_members).reshape(num_t, self.num_members, -1)
-            obs = states.obs.astype(jnp.float32)  # the policy sees what the CPU backend gives it
+            obs = carry[0].obs.astype(jnp.float32)  # the policy sees what the CPU backend gives it
             actions = jnp.stack([pol(actor_params, obs[i], keys[i]) for i, pol in enumerate(policies)])
-            actions = jnp.clip(actions, -1.0, 1.0)  # OGBench's evaluation clips actions too
-            new = jax.vmap(jax.vmap(jax.vmap(env.step)))(states, actions.astype(states.obs.dtype))
-
-            def keep(n, o):  # finished episodes are frozen
-                mask = active.reshape(active.shape + (1,) * (n.ndim - active.ndim))
-                return jnp.where(mask, n, o)
-
-            states = jax.tree.map(keep, new, states)
-            success = jnp.where(active, new.success, success)
-            length = length + active
-            active = active & ~new.done
-            return (states, active, success, length), None
+            return self._advance(carry, actions, t), None
 
         def chunk(actor_params, carry, step_keys, first_step):
             ts = first_step + jnp.arange(step_keys.shape[0])
             return jax.lax.scan(lambda c, xs: body(actor_params, c, xs), carry, (step_keys, ts))[0]
 
         donate = () if jax.default_backend() == 'cpu' else (1,)  # the CPU cannot reuse donated buffers
-        return jax.jit(start), jax.jit(chunk, donate_argnums=donate)
+        return jax.jit(self._start(num_t)), jax.jit(chunk, donate_argnums=donate)
+
+    def run(self, policy, episode_seeds: np.ndarray, key) -> dict:
+        """Roll out every episode once with a host-side policy (obs (M, E, D) numpy, key) -> actions (M, E, A),
+        as CPUBackend.run does: one jitted batched step per control step (for scripted policies such as
+        OGBench's oracles; trained policies go through `run_many`, which keeps them on the device)."""
+        with self._precision():
+            seeds = np.asarray(episode_seeds, np.int64).astype(np.uint32)
+            reset_keys = jax.vmap(jax.vmap(jax.random.PRNGKey))(jnp.asarray(seeds))
+            carry = jax.jit(self._start(1))(reset_keys, jnp.asarray(self.task_index))
+            advance = jax.jit(self._advance)
+            for t in range(self.max_episode_steps):
+                active = np.asarray(carry[1])
+                if not active.any():
+                    break
+                key, step_key = jax.random.split(key)
+                actions = np.asarray(policy(np.asarray(carry[0].obs[0]), step_key))
+                carry = advance(carry, jnp.asarray(actions)[None], jnp.int32(t))
+            return {'success': np.asarray(carry[2][0]).astype(np.float32), 'length': np.asarray(carry[3][0])}
 
     def run_many(self, policies, actor_params, episode_seeds: np.ndarray, key) -> list[dict]:
         """Roll out every episode once per policy; the same initial states for every policy.
