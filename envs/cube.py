@@ -30,12 +30,17 @@ class CubeMjx(ManipSpaceMjx):
         self.num_subtasks = self.num_cubes
         self.task_id = int(u.cur_task_id)  # the singletask id fixes the task (no cube permutation)
         # All tasks of the dataset, so members evaluating different tasks share one vmap (reset_task).
-        self.task_init_xyzs = np.stack([np.asarray(t['init_xyzs']) for t in u.task_infos])
-        self.task_goal_xyzs = np.stack([np.asarray(t['goal_xyzs']) for t in u.task_infos])
+        self.task_init_xyzs, self.task_goal_xyzs = self.cube_task_tables(u.task_infos)
         m = u._model
         self.cube_qpos = np.asarray([m.jnt_qposadr[m.joint(f'object_joint_{i}').id] for i in range(self.num_cubes)])
         self.target_mocap = np.asarray(u._cube_target_mocap_ids)
         self.observation_size = 19 + 9 * self.num_cubes
+
+    @staticmethod
+    def cube_task_tables(task_infos):
+        """(init, goal) cube positions of every task, (tasks, cubes, 3) each."""
+        return (np.stack([np.asarray(t['init_xyzs']) for t in task_infos]),
+                np.stack([np.asarray(t['goal_xyzs']) for t in task_infos]))
 
     def cube_xyz(self, qpos):
         return jnp.stack([qpos[a:a + 3] for a in self.cube_qpos])
@@ -46,12 +51,16 @@ class CubeMjx(ManipSpaceMjx):
     def task_successes(self, d, extras):
         return jnp.linalg.norm(self.cube_xyz(d.qpos) - extras['goal_xyzs'], axis=-1) <= GOAL_TOLERANCE
 
-    def observation(self, d, extras):
+    def cube_obs(self, d):
+        """Per cube: position (scaled, centred), quaternion, cos and sin of its yaw."""
         c = jnp.asarray(XYZ_CENTER, d.qpos.dtype)
         xyz, quat = self.cube_xyz(d.qpos), self.cube_quat(d.qpos)
         yaw = yaw_of_quat(quat)
         cubes = jnp.concatenate([(xyz - c) * XYZ_SCALE, quat, jnp.cos(yaw)[:, None], jnp.sin(yaw)[:, None]], axis=1)
-        return jnp.concatenate([self.proprio_obs(d), cubes.reshape(-1)])
+        return cubes.reshape(-1)
+
+    def observation(self, d, extras):
+        return jnp.concatenate([self.proprio_obs(d), self.cube_obs(d)])
 
     def reset(self, key: jax.Array) -> EnvState:
         return self.reset_task(key, self.task_id - 1)
@@ -60,6 +69,15 @@ class CubeMjx(ManipSpaceMjx):
         """Reset into task `task_index` (0-based, may be traced). OGBench's task-mode reset: home arm, IK to a random pinch pose, cubes at the task's initial
         positions with U(+-1 cm) xy noise and a uniform yaw. (OGBench's goal-observation pass before it
         restores qpos/qvel and leaves only stale ctrl/cfrc_ext behind, which the first step overwrites.)"""
+        qpos, goals = self.reset_arm_and_cubes(key, task_index)
+        d = self.new_data(qpos)
+        d = d.replace(mocap_pos=d.mocap_pos.at[self.target_mocap].set(goals))
+        extras = {'goal_xyzs': goals, 'success': jnp.zeros((), bool)}  # OGBench forces _success False at reset
+        return self.initial_state(d, extras)
+
+    def reset_arm_and_cubes(self, key, task_index):
+        """qpos with the arm at IK of a random pinch pose and the cubes at the task's initial positions with
+        U(+-1 cm) xy noise and a uniform yaw; the task's cube goals."""
         dtype = jnp.zeros(()).dtype
         k_arm, k_xy, k_yaw = jax.random.split(key, 3)
         qpos = jnp.asarray(self.qpos0, dtype).at[self.arm_qpos].set(jnp.asarray(self.home_qpos, dtype))
@@ -69,11 +87,10 @@ class CubeMjx(ManipSpaceMjx):
         xyz = jnp.asarray(self.task_init_xyzs, dtype)[task_index].at[:, :2].add(xy_noise)
         for i, adr in enumerate(self.cube_qpos):
             qpos = qpos.at[adr:adr + 3].set(xyz[i]).at[adr + 3:adr + 7].set(z_quat(yaws[i]))
-        d = self.new_data(qpos)
-        goals = jnp.asarray(self.task_goal_xyzs, dtype)[task_index]
-        d = d.replace(mocap_pos=d.mocap_pos.at[self.target_mocap].set(goals))
-        extras = {'goal_xyzs': goals, 'success': jnp.zeros((), bool)}  # OGBench forces _success False at reset
-        zero = jnp.zeros((), dtype)
+        return qpos, jnp.asarray(self.task_goal_xyzs, dtype)[task_index]
+
+    def initial_state(self, d, extras) -> EnvState:
+        zero = jnp.zeros((), d.qpos.dtype)
         return EnvState(data=d, obs=self.observation(d, extras), reward=zero, done=jnp.zeros((), bool),
                         terminated=jnp.zeros((), bool), success=jnp.zeros((), bool), step=jnp.zeros((), jnp.int32),
                         extras=extras)
@@ -87,24 +104,24 @@ class CubeMjx(ManipSpaceMjx):
                 'site_xmat': d.site_xmat.copy(), 'cfrc_ext': d.cfrc_ext.copy(),
                 'goal_xyzs': d.mocap_pos[self.target_mocap].copy(), 'success': np.asarray(bool(u._success))}
 
+    def extras_from_arrays(self, a: dict) -> dict:
+        dtype = jnp.zeros(()).dtype
+        return {'goal_xyzs': jnp.asarray(a['goal_xyzs'], dtype), 'success': jnp.asarray(a['success'], bool)}
+
     def state_from_arrays(self, a: dict) -> EnvState:
         """An MJX state equal to a `reference_arrays` snapshot (qpos, qvel, ctrl, act, warm start, the stale
         site poses and contact forces MuJoCo leaves in mjData, cached success); pure, so it can be vmapped."""
         dtype = jnp.zeros(()).dtype
-        d = self.new_data(jnp.asarray(a['qpos'], dtype))
+        extras = self.extras_from_arrays(a)
+        d = self.new_data(jnp.asarray(a['qpos'], dtype), self.step_model(extras))
         d = d.replace(qvel=jnp.asarray(a['qvel'], dtype), ctrl=jnp.asarray(a['ctrl'], dtype),
                       act=jnp.asarray(a['act'], dtype), time=jnp.asarray(a['time'], dtype),
                       qacc_warmstart=jnp.asarray(a['qacc_warmstart'], dtype))
         d = d.replace(site_xpos=jnp.asarray(a['site_xpos'], dtype),
                       site_xmat=jnp.asarray(a['site_xmat'], dtype).reshape(d.site_xmat.shape))
         d = d.replace(_impl=d._impl.replace(cfrc_ext=jnp.asarray(a['cfrc_ext'], dtype)))  # stale, as in MuJoCo
-        goals = jnp.asarray(a['goal_xyzs'], dtype)
-        d = d.replace(mocap_pos=d.mocap_pos.at[self.target_mocap].set(goals))
-        extras = {'goal_xyzs': goals, 'success': jnp.asarray(a['success'], bool)}
-        zero = jnp.zeros((), dtype)
-        return EnvState(data=d, obs=self.observation(d, extras), reward=zero, done=jnp.zeros((), bool),
-                        terminated=jnp.zeros((), bool), success=jnp.zeros((), bool), step=jnp.zeros((), jnp.int32),
-                        extras=extras)
+        d = d.replace(mocap_pos=d.mocap_pos.at[self.target_mocap].set(extras['goal_xyzs']))
+        return self.initial_state(d, extras)
 
     def state_from_reference(self, ref_env) -> EnvState:
         """An MJX state equal to the OGBench CPU env's current state, for one-step parity checks."""

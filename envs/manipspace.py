@@ -29,14 +29,21 @@ ACTION_SCALE = np.array([0.05, 0.05, 0.05, 0.3, 1.0])  # OGBench's unnormalisati
 # What the JAX backend (impl='jax') needs changed in OGBench's model. impl='warp' uses the model unchanged.
 MJX_MODEL_CHANGES = {
     'jax': (
-        "the UR5e wrist_3 'eef_collision' cylinder (r 0.04, half-length 0.02) becomes a box of half-sizes "
-        '(0.04, 0.04, 0.02): MJX-JAX has no cylinder-mesh/cylinder-box collisions; the box keeps the axial extent',
+        'every colliding cylinder (r, half-length h) becomes a box of half-sizes (r, r, h): MJX-JAX has no '
+        'cylinder-mesh/cylinder-box collisions; the box keeps the axial extent and the flat ends. These are the '
+        "UR5e wrist_3 'eef_collision' (all manipulation envs) and, in scene, the button rods and caps and the "
+        'window-handle discs',
         'the Robotiq 2F-85 mesh geoms (base_mount, base, drivers, couplers, spring links, followers) stop '
         'colliding (contype = conaffinity = 0): convex-mesh collisions dominate MJX cost; the pads (boxes), which '
         'hold the objects, keep colliding',
+        'body pairs of fixtures (bodies that are static or move only on limited slide joints: scene\'s drawer, '
+        'window and buttons) whose geoms cannot touch anywhere in their joint ranges (bounding spheres apart by '
+        'more than the travel plus 5 cm) are excluded from collision detection: MJX-JAX has no broad phase, so '
+        'every remaining pair costs a contact slot each substep; C MuJoCo never finds contacts between them',
     ),
     'warp': (),
 }
+FIXTURE_CLEARANCE = 0.05  # extra distance (m) beyond joint ranges, e.g. for soft joint limits
 
 
 def make_ogbench_env(env_id: str, **kwargs):
@@ -55,10 +62,9 @@ def prepare_model(model: mujoco.MjModel, impl: str) -> mujoco.MjModel:
         raise ValueError(f"impl must be one of {list(MJX_MODEL_CHANGES)}, got {impl!r}")
     m = copy.deepcopy(model)
     if impl == 'jax':
-        wrist = m.body('ur5e/wrist_3_link').id
         for g in range(m.ngeom):
             collides = m.geom_contype[g] or m.geom_conaffinity[g]
-            if m.geom_type[g] == mujoco.mjtGeom.mjGEOM_CYLINDER and m.geom_bodyid[g] == wrist and collides:
+            if m.geom_type[g] == mujoco.mjtGeom.mjGEOM_CYLINDER and collides:
                 r, h = m.geom_size[g, 0], m.geom_size[g, 1]
                 m.geom_type[g] = mujoco.mjtGeom.mjGEOM_BOX
                 m.geom_size[g] = (r, r, h)
@@ -68,6 +74,52 @@ def prepare_model(model: mujoco.MjModel, impl: str) -> mujoco.MjModel:
                 m.geom_contype[g] = 0
                 m.geom_conaffinity[g] = 0
     return m
+
+
+def fixture_travel(m: mujoco.MjModel, body: int) -> float | None:
+    """How far a body can move from its qpos0 pose: 0 for static bodies, the summed slide ranges for bodies
+    moved only by limited slide joints, None for anything else (arm, gripper, free objects)."""
+    travel = 0.0
+    while m.body_weldid[body] != 0:
+        for j in range(m.body_jntadr[body], m.body_jntadr[body] + m.body_jntnum[body]):
+            if m.jnt_type[j] != mujoco.mjtJoint.mjJNT_SLIDE or not m.jnt_limited[j]:
+                return None
+            q0 = m.qpos0[m.jnt_qposadr[j]]
+            travel += max(abs(m.jnt_range[j, 0] - q0), abs(m.jnt_range[j, 1] - q0))
+        body = m.body_parentid[body]
+    return travel
+
+
+def unreachable_fixture_pairs(m: mujoco.MjModel) -> list[tuple[int, int]]:
+    """Body pairs of fixtures none of whose colliding geoms can come within reach of each other."""
+    d = mujoco.MjData(m)
+    mujoco.mj_forward(m, d)
+    collides = (m.geom_contype | m.geom_conaffinity) > 0
+    geoms = {b: [g for g in range(m.body_geomadr[b], m.body_geomadr[b] + m.body_geomnum[b]) if collides[g]]
+             for b in range(m.nbody)}
+    travel = {b: fixture_travel(m, b) for b in range(m.nbody) if geoms[b]}
+    fixtures = [b for b, t in travel.items() if t is not None]
+    out = []
+    for i, b1 in enumerate(fixtures):
+        for b2 in fixtures[i + 1:]:
+            if m.body_weldid[b1] == m.body_weldid[b2]:
+                continue  # filtered by MuJoCo already
+            reach = travel[b1] + travel[b2] + FIXTURE_CLEARANCE
+            apart = all(
+                m.geom_rbound[g1] > 0 and m.geom_rbound[g2] > 0  # rbound 0: a plane, always in reach
+                and np.linalg.norm(d.geom_xpos[g1] - d.geom_xpos[g2])
+                > m.geom_rbound[g1] + m.geom_rbound[g2] + m.geom_margin[g1] + m.geom_margin[g2] + reach
+                for g1 in geoms[b1] for g2 in geoms[b2])
+            if apart:
+                out.append((b1, b2))
+    return out
+
+
+def exclude_body_pairs(model, pairs):
+    """An MJX model that also skips these body pairs (MuJoCo's <exclude> signature, body1 << 16 + body2)."""
+    extra = [(min(a, b) << 16) + max(a, b) for a, b in pairs]
+    signature = np.unique(np.concatenate([np.asarray(model.exclude_signature), np.asarray(extra, np.int64)]))
+    return model.replace(exclude_signature=signature.astype(np.asarray(model.exclude_signature).dtype))
 
 
 class ManipSpaceMjx(MjxEnv):
@@ -85,6 +137,9 @@ class ManipSpaceMjx(MjxEnv):
         self.max_episode_steps = ref.spec.max_episode_steps
         self.mj_model = prepare_model(u._model, impl)
         self.model = mjx.put_model(self.mj_model, impl=impl)
+        if impl == 'jax':
+            self.excluded_fixture_pairs = unreachable_fixture_pairs(self.mj_model)
+            self.model = exclude_body_pairs(self.model, self.excluded_fixture_pairs)
         self.n_substeps = int(round(u._control_timestep / u._model.opt.timestep))
         self.ik = DiffIK(u._ik._model)
 
@@ -137,11 +192,12 @@ class ManipSpaceMjx(MjxEnv):
         ctrl = ctrl.at[self.gripper_actuators].set(255.0 * target_opening)
         return d.replace(ctrl=ctrl)
 
-    def physics(self, d):
+    def physics(self, d, model=None):
         """25 physics substeps (implicitfast, 2 ms) and the contact forces of mj_rnePostConstraint."""
+        model = self.model if model is None else model
         step = physics.step if self.impl == 'jax' else mjx.step
-        d = jax.lax.fori_loop(0, self.n_substeps, lambda _, x: step(self.model, x), d)
-        return mjx.rne_postconstraint(self.model, d)
+        d = jax.lax.fori_loop(0, self.n_substeps, lambda _, x: step(model, x), d)
+        return mjx.rne_postconstraint(model, d)
 
     # ------------------------------------------------------------------------------- observation
     def proprio_obs(self, d):
@@ -164,9 +220,9 @@ class ManipSpaceMjx(MjxEnv):
         yaw = jax.random.uniform(k_yaw, (), dtype, -jnp.pi, jnp.pi)
         return self._solve_arm(pos, yaw, jnp.asarray(self.home_qpos, dtype))
 
-    def new_data(self, qpos):
-        d = mjx.make_data(self.model)
-        return mjx.forward(self.model, d.replace(qpos=qpos))
+    def new_data(self, qpos, model=None):
+        d = mjx.make_data(self.model)  # shapes only; `model` may carry traced per-env fields (scene's locks)
+        return mjx.forward(self.model if model is None else model, d.replace(qpos=qpos))
 
     # -------------------------------------------------------------------------------------- step
     def task_successes(self, d, extras):
@@ -176,8 +232,12 @@ class ManipSpaceMjx(MjxEnv):
     def observation(self, d, extras):
         raise NotImplementedError
 
-    def post_physics(self, d, extras):
-        """Family logic after the physics (scene's buttons); returns (d, extras)."""
+    def step_model(self, extras):
+        """The MJX model this environment steps with (scene: joint damping set by its locks)."""
+        return self.model
+
+    def post_physics(self, prev, d, extras):
+        """Family logic after the physics (scene's buttons), given the data before it; returns (d, extras)."""
         return d, extras
 
     def step(self, state: EnvState, action: jax.Array) -> EnvState:
@@ -187,8 +247,8 @@ class ManipSpaceMjx(MjxEnv):
         pre_success = extras['success']
         pre_reward = jnp.sum(self.task_successes(d, extras)) - self.num_subtasks
         d = self.set_control(d, action)
-        d = self.physics(d)
-        d, extras = self.post_physics(d, extras)
+        d = self.physics(d, self.step_model(extras))
+        d, extras = self.post_physics(state.data, d, extras)
         post_ok = self.task_successes(d, extras)
         extras = dict(extras, success=jnp.all(post_ok))
         if self.success_timing == 'pre':

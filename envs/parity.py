@@ -40,6 +40,13 @@ def observation_blocks(env) -> dict[str, slice]:
     for i in range(getattr(env, 'num_cubes', 0)):
         blocks[f'cube{i}_pos'] = slice(19 + 9 * i, 22 + 9 * i)
         blocks[f'cube{i}_quat_yaw'] = slice(22 + 9 * i, 28 + 9 * i)
+    if getattr(env, 'num_buttons', 0):  # scene: per button one-hot state, position, velocity; drawer; window
+        o = 19 + 9 * env.num_cubes
+        for i in range(env.num_buttons):
+            blocks[f'button{i}_state'] = slice(o + 4 * i, o + 4 * i + 2)
+            blocks[f'button{i}_pos_vel'] = slice(o + 4 * i + 2, o + 4 * i + 4)
+        o += 4 * env.num_buttons
+        blocks['drawer'], blocks['window'] = slice(o, o + 2), slice(o + 2, o + 4)
     return blocks
 
 

@@ -10,14 +10,26 @@ by matching single steps from identical states:
   driver joints with moment 0.5 each, and its cross terms moved them by 0.05 rad/s per substep.
 `step` runs `mjx.forward`, then the implicit velocity update with that damping. From identical states it
 matches `mj_step` to 1e-13 in float64, for saturated and unsaturated servos and gripper (tests/test_envs_physics.py).
+
+Importing this module also replaces MJX-JAX's Newton-solver Hessian update for elliptic cones (OGBench's
+manipulation models use Newton + elliptic). MJX 3.17 builds it as J^T C J with C a *dense* nefc x nefc
+matrix, filled by one scatter per contact: memory quadratic in the constraint rows (scene: 11,271 rows, 1 GB
+per world and solver iteration; 20 worlds ran out of 35 GB) and a trace that grows with the contact slots
+(the slow compiles). `_update_gradient_elliptic` computes the same sum, J^T diag(D active) J plus
+J_c^T H_c J_c for every cone, with gathers and one einsum per cone size.
 """
 
 from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from mujoco import mjx
-from mujoco.mjx._src import forward as _mjx_forward  # _advance: MJX's own position/velocity/time update
+from mujoco.mjx._src import (
+    forward as _mjx_forward,  # _advance: MJX's own position/velocity/time update
+)
+from mujoco.mjx._src import solver as _mjx_solver
+from mujoco.mjx._src import support as _mjx_support
 
 
 def implicit_damping(m, d):
@@ -45,3 +57,29 @@ def step(m, d):
     factor = jax.scipy.linalg.cho_factor(qm)
     qacc = jax.scipy.linalg.cho_solve(factor, d.qfrc_smooth + d.qfrc_constraint)
     return _mjx_forward._advance(m, d, d.act_dot, qacc)
+
+
+_mjx_update_gradient = _mjx_solver._update_gradient
+
+
+def _update_gradient_elliptic(m, d, ctx):
+    """MJX's `_update_gradient` (Newton step M^-1 grad with the constraint Hessian) without the dense matrix."""
+    if not (m.opt.solver == mjx.SolverType.NEWTON and m.opt.cone == mjx.ConeType.ELLIPTIC):
+        return _mjx_update_gradient(m, d, ctx)
+    grad = ctx.Ma - d.qfrc_smooth - ctx.qfrc_constraint
+    jac = d._impl.efc_J
+    h = (jac.T * (d._impl.efc_D * ctx.active)) @ jac
+    contact = d._impl.contact
+    cones = np.asarray(contact.dim) > 1  # static: the contact slots are fixed at make_data
+    addr, dim = np.asarray(contact.efc_address)[cones], np.asarray(contact.dim)[cones]
+    for c in np.unique(dim):
+        idx = np.flatnonzero(dim == c)  # ctx.h is indexed like the cones
+        jc = jac[addr[idx][:, None] + np.arange(c)]  # (k, c, nv)
+        h = h + jnp.einsum('kia,kib->ab', jc, jnp.einsum('kij,kjb->kib', ctx.h[idx, :c, :c], jc))
+    h = _mjx_support.full_m(m, d) + h
+    h = (h + h.T) * 0.5  # as MJX: symmetrise before Cholesky
+    mgrad = jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(h), grad)
+    return ctx.replace(grad=grad, Mgrad=mgrad)
+
+
+_mjx_solver._update_gradient = _update_gradient_elliptic

@@ -19,10 +19,17 @@ def _cube(env_id, **kwargs):
     return CubeMjx(env_id, **kwargs)
 
 
-# dataset name (without version) -> constructor. Scene and the locomotion families join as they land.
+def _scene(env_id, **kwargs):
+    from envs.scene import SceneMjx
+
+    return SceneMjx(env_id, **kwargs)
+
+
+# dataset name (without version) -> constructor. The locomotion families join as they land.
 PORTS = {
     'cube-single-play': _cube,
     'cube-double-play': _cube,
+    'scene-play': _scene,
 }
 
 

@@ -38,3 +38,32 @@ def test_implicitfast_step_matches_c_mujoco_with_saturated_servos():
             np.testing.assert_allclose(np.asarray(ours.qpos), d.qpos, atol=1e-11)
             # MJX's own implicitfast keeps the clamped actuators' damping and misses by orders of magnitude more
             assert np.abs(np.asarray(theirs.qvel) - d.qvel).max() > 1e-3
+
+
+def test_sparse_elliptic_newton_hessian_equals_mjx_dense_one():
+    """envs.physics replaces MJX's dense J^T C J (nefc x nefc C) by per-cone blocks; same Newton direction."""
+    from mujoco.mjx._src import solver
+
+    env = ogbench.make_env_and_datasets('cube-single-play-singletask-task2-v0', env_only=True)
+    env.reset(seed=3)
+    u = env.unwrapped
+    model = prepare_model(u._model, 'jax')
+    with jax.enable_x64(True):
+        mx = mjx.put_model(model, impl='jax')
+        qpos = u._data.qpos.copy()
+        qpos[u._model.jnt_qposadr[u._model.joint('object_joint_0').id] + 2] -= 0.001  # 1 mm into the table
+        d = mjx.make_data(mx).replace(qpos=jnp.asarray(qpos), mocap_pos=jnp.asarray(u._data.mocap_pos))
+        d = jax.jit(mjx.forward)(mx, d)  # the cube's contacts with the table are active
+
+        def both(d, qacc):
+            ctx = solver.Context.create(mx, d.replace(qacc=qacc))
+            ctx = solver._update_constraint(mx, d, ctx)  # cone Hessians at this qacc
+            return ctx.h, physics._mjx_update_gradient(mx, d, ctx).Mgrad, physics._update_gradient_elliptic(mx, d, ctx).Mgrad
+
+        rng, cone_terms = np.random.default_rng(0), 0
+        for _ in range(4):
+            qacc = d.qacc_smooth + jnp.asarray(rng.normal(0, 20, mx.nv))
+            h, dense, sparse = jax.jit(both)(d, qacc)
+            cone_terms += int((np.abs(np.asarray(h)).max(axis=(1, 2)) > 0).sum())
+            np.testing.assert_allclose(np.asarray(sparse), np.asarray(dense), rtol=1e-9, atol=1e-9)
+        assert cone_terms > 0  # some cones were in the middle zone, so the block terms were compared
