@@ -34,7 +34,9 @@ from envs import registry
 
 
 def observation_blocks(env) -> dict[str, slice]:
-    """Named slices of a manipulation observation (OGBench's compute_observation order)."""
+    """Named slices of an observation: the env's own, else OGBench's manipulation layout."""
+    if hasattr(env, 'observation_blocks'):
+        return env.observation_blocks()
     blocks = {'arm_qpos': slice(0, 6), 'arm_qvel': slice(6, 12), 'effector_pos': slice(12, 15),
               'effector_yaw': slice(15, 17), 'gripper': slice(17, 18), 'gripper_contact': slice(18, 19)}
     for i in range(getattr(env, 'num_cubes', 0)):
@@ -122,6 +124,8 @@ def closed_loop_success(env_id: str, episodes: int, seed: int, workers: int | No
     env_ids = [base.replace('-singletask-', f'-singletask-task{t}-') for t in range(1, registry.NUM_TASKS + 1)]
     noise = NOISE if noise is None else noise
     seeds = episode_seeds(list(range(len(env_ids))), episodes, eval_round=seed)
+    if not env_id.startswith('cube-'):
+        raise NotImplementedError(f'--closed-loop drives OGBench cube plan oracles; {env_id} has none from observations yet')
     mjx_backend = MJXBackend(env_ids, episodes, progress=False)
     env = mjx_backend.env
     goals = env.task_goal_xyzs[mjx_backend.task_index]

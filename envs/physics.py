@@ -17,17 +17,24 @@ matrix, filled by one scatter per contact: memory quadratic in the constraint ro
 per world and solver iteration; 20 worlds ran out of 35 GB) and a trace that grows with the contact slots
 (the slow compiles). `_update_gradient_elliptic` computes the same sum, J^T diag(D active) J plus
 J_c^T H_c J_c for every cone, with gathers and one einsum per cone size.
+
+It also replaces MJX's plane-capsule collision frame by C MuJoCo's. Both align the first tangent with the
+capsule axis, but MJX falls back to a fixed axis whenever the axis' projection on the plane is shorter than
+0.5 (a capsule steeper than 60 degrees), while C (mjc_PlaneCapsule, then mju_makeFrame) orthogonalises the
+axis whatever its slope. Pyramidal friction cones depend on the tangents, so the ant's steep lower legs on
+the floor got different contact forces (0.2 m/s in one 0.02 s step, docs/parity.md).
 """
 
 from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import mujoco
 import numpy as np
 from mujoco import mjx
-from mujoco.mjx._src import (
-    forward as _mjx_forward,  # _advance: MJX's own position/velocity/time update
-)
+from mujoco.mjx._src import collision_driver as _mjx_collision_driver
+from mujoco.mjx._src import collision_primitive as _mjx_collision_primitive
+from mujoco.mjx._src import forward as _mjx_forward
 from mujoco.mjx._src import solver as _mjx_solver
 from mujoco.mjx._src import support as _mjx_support
 
@@ -83,3 +90,23 @@ def _update_gradient_elliptic(m, d, ctx):
 
 
 _mjx_solver._update_gradient = _update_gradient_elliptic
+
+
+@_mjx_collision_primitive.collider(ncon=2)
+def _plane_capsule(plane, cap):
+    """Two plane-capsule contacts (the end spheres) with C MuJoCo's frame: normal, then the capsule axis
+    made orthogonal to it."""
+    n, axis = plane.mat[:, 2], cap.mat[:, 2]
+    b = axis - n * jnp.dot(n, axis)
+    b_norm = jnp.linalg.norm(b)
+    b = jnp.where(b_norm < mujoco.mjMINVAL, jnp.array([1.0, 0.0, 0.0], b.dtype), b / jnp.maximum(b_norm, mujoco.mjMINVAL))
+    frame = jnp.stack([n, b, jnp.cross(n, b)])[None]
+    segment = axis * cap.size[1]
+    out = []
+    for offset in (segment, -segment):
+        dist, pos = _mjx_collision_primitive._plane_sphere(n, plane.pos, cap.pos + offset, cap.size[0])
+        out.append((dist[None], pos[None], frame))
+    return jax.tree.map(lambda *x: jnp.concatenate(x), *out)
+
+
+_mjx_collision_driver._COLLISION_FUNC[(mjx.GeomType.PLANE, mjx.GeomType.CAPSULE)] = _plane_capsule

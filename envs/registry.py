@@ -25,11 +25,19 @@ def _scene(env_id, **kwargs):
     return SceneMjx(env_id, **kwargs)
 
 
-# dataset name (without version) -> constructor. The locomotion families join as they land.
+def _antmaze(env_id, **kwargs):
+    from envs.locomaze import AntMazeMjx
+
+    return AntMazeMjx(env_id, **kwargs)
+
+
+# dataset name (without version) -> constructor. humanoidmaze and antsoccer join as they land.
 PORTS = {
     'cube-single-play': _cube,
     'cube-double-play': _cube,
     'scene-play': _scene,
+    'antmaze-large-navigate': _antmaze,
+    'antmaze-giant-navigate': _antmaze,
 }
 
 

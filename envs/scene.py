@@ -26,6 +26,18 @@ DRAWER_RANGE, WINDOW_RANGE = (-0.16, 0.0), (0.0, 0.2)
 UNSTABLE_MARGIN = 0.2  # task mode: a cube this far outside the workspace is teleported (OGBench's post_step)
 
 
+def toggle_buttons(before, after, states):
+    """OGBench's edge trigger: a button flips when its joint goes from above PRESS_THRESHOLD (before the
+    control step's substeps) to at or below it (after them)."""
+    pressed = (before > PRESS_THRESHOLD) & (after <= PRESS_THRESHOLD)
+    return jnp.where(pressed, 1 - states, states)
+
+
+def lock_damping(states):
+    """Damping of the joint each button locks (drawer, window): locked while the button's state is 0."""
+    return jnp.where(states == 0, LOCKED_DAMPING, FREE_DAMPING)
+
+
 class SceneMjx(CubeMjx):
     num_buttons = 2
 
@@ -58,8 +70,7 @@ class SceneMjx(CubeMjx):
     def step_model(self, extras):
         """The model with the drawer and window damping of the current button states (button 0 locks the
         drawer, button 1 the window)."""
-        locked = extras['button_states'] == 0
-        damping = jnp.where(locked, LOCKED_DAMPING, FREE_DAMPING).astype(self.model.dof_damping.dtype)
+        damping = lock_damping(extras['button_states']).astype(self.model.dof_damping.dtype)
         dof_damping = jnp.asarray(self.model.dof_damping).at[jnp.array([self.drawer_dof, self.window_dof])].set(damping)
         return self.model.replace(dof_damping=dof_damping)
 
@@ -85,9 +96,7 @@ class SceneMjx(CubeMjx):
         MuJoCo's forward leaves the contact forces of mj_rnePostConstraint and the warm start as they are)."""
         key, k_stab = jax.random.split(extras['key'])
         d = self._stabilise(d, k_stab)
-        before, after = prev.qpos[self.button_qpos], d.qpos[self.button_qpos]
-        pressed = (before > PRESS_THRESHOLD) & (after <= PRESS_THRESHOLD)
-        states = jnp.where(pressed, 1 - extras['button_states'], extras['button_states'])
+        states = toggle_buttons(prev.qpos[self.button_qpos], d.qpos[self.button_qpos], extras['button_states'])
         extras = dict(extras, button_states=states, key=key)
         fresh = mjx.forward(self.step_model(extras), d)
         d = fresh.replace(qacc_warmstart=d.qacc_warmstart, _impl=fresh._impl.replace(cfrc_ext=d._impl.cfrc_ext))

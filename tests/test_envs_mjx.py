@@ -11,7 +11,8 @@ def test_registry_lists_ports_and_rejects_unknown_ids():
     assert 'cube-single-play-singletask-task2-v0' in ids and 'cube-double-play-singletask-v0' in ids
     assert registry.has_port('cube-single-play-singletask-task5-v0')
     assert not registry.has_port('cube-single-play-singletask-task6-v0')
-    assert not registry.has_port('antmaze-large-navigate-singletask-task1-v0')  # not ported yet
+    assert registry.has_port('scene-play-singletask-v0') and registry.has_port('antmaze-giant-navigate-singletask-task3-v0')
+    assert not registry.has_port('humanoidmaze-medium-navigate-singletask-task1-v0')  # not ported yet
     with pytest.raises(registry.UnknownEnvError, match='cube-single-play-singletask-task1-v0'):
         registry.make('cube-triple-play-singletask-task1-v0')
 
@@ -25,7 +26,7 @@ def test_resolve_backend():
     with pytest.raises(ValueError, match='unknown eval backend'):
         resolve_backend('gpu', 'cube-single-play-singletask-task2-v0')
     with pytest.raises(ValueError, match='no MJX port'):
-        make_backend('mjx', ['antmaze-large-navigate-singletask-task1-v0'], 1)
+        make_backend('mjx', ['humanoidmaze-medium-navigate-singletask-task1-v0'], 1)
 
 
 @pytest.fixture(scope='module')

@@ -67,3 +67,29 @@ def test_sparse_elliptic_newton_hessian_equals_mjx_dense_one():
             cone_terms += int((np.abs(np.asarray(h)).max(axis=(1, 2)) > 0).sum())
             np.testing.assert_allclose(np.asarray(sparse), np.asarray(dense), rtol=1e-9, atol=1e-9)
         assert cone_terms > 0  # some cones were in the middle zone, so the block terms were compared
+
+
+def test_ant_rk4_step_with_steep_leg_on_the_floor_matches_c_mujoco():
+    """The ant's lower leg touches the floor at 72 degrees from horizontal: MJX's own plane-capsule frame
+    falls back to a fixed tangent there (0.09 m/s off after one RK4 step); with C's frame (envs.physics) one
+    step matches mj_step."""
+    from envs.locomaze import recompile_for_mjx
+
+    env = ogbench.make_env_and_datasets('antmaze-large-navigate-singletask-task1-v0', env_only=True)
+    env.reset(seed=0)
+    u = env.unwrapped
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        env.step(rng.uniform(-1, 1, 8))
+    model = recompile_for_mjx(u.fullpath, 'jax')
+    with jax.enable_x64(True):
+        mx = mjx.put_model(model, impl='jax')
+        d = mujoco.MjData(model)
+        d.qpos[:], d.qvel[:], d.ctrl[:], d.qacc_warmstart[:] = u.data.qpos, u.data.qvel, 0.5, u.data.qacc_warmstart
+        dj = mjx.make_data(mx).replace(qpos=jnp.asarray(d.qpos), qvel=jnp.asarray(d.qvel), ctrl=jnp.asarray(d.ctrl),
+                                       qacc_warmstart=jnp.asarray(d.qacc_warmstart))
+        mujoco.mj_forward(model, d)
+        assert d.ncon >= 1  # the leg is on the floor
+        dj = jax.jit(mjx.step)(mx, dj)
+        mujoco.mj_step(model, d)
+        np.testing.assert_allclose(np.asarray(dj.qvel), d.qvel, atol=1e-6)

@@ -1,0 +1,76 @@
+"""scene-play port: the button edge trigger and the locks (fast), and a button press against OGBench (slow)."""
+
+import warnings
+
+import numpy as np
+import pytest
+
+warnings.filterwarnings('ignore')
+
+
+def test_toggle_rule_is_an_edge_trigger_at_control_rate():
+    from envs.scene import toggle_buttons
+
+    states = np.array([0, 1])
+    # both cross -0.02 downwards: both flip
+    assert toggle_buttons(np.array([0.0, -0.019]), np.array([-0.021, -0.02]), states).tolist() == [1, 0]
+    # held down (already below before the step) or released; short of -0.02, or pressed and back up within
+    # the step (the rule sees only both ends): no change
+    assert toggle_buttons(np.array([-0.03, -0.025]), np.array([-0.03, -0.01]), states).tolist() == [0, 1]
+    assert toggle_buttons(np.array([0.0, 0.0]), np.array([-0.0199, 0.0]), states).tolist() == [0, 1]
+
+
+def test_locks_follow_button_states():
+    from envs.scene import FREE_DAMPING, LOCKED_DAMPING, lock_damping
+
+    assert lock_damping(np.array([0, 1])).tolist() == [LOCKED_DAMPING, FREE_DAMPING]
+    assert lock_damping(np.array([1, 0])).tolist() == [FREE_DAMPING, LOCKED_DAMPING]
+
+
+@pytest.mark.slow
+def test_button_press_toggles_and_unlocks_like_ogbench():
+    """Push button 0 of task 4 (buttons [0, 0], both locked) down with a 3 N external force, as the spec's
+    check did, in OGBench and in the MJX port from the same state: the state flips once, the drawer unlocks,
+    holding does not re-toggle, and the observations agree (float64). The pressed button itself rests on its
+    base through its caps, which impl='jax' models as boxes (MJX_MODEL_CHANGES): its depth departs from
+    OGBench's (0.6 mm after 3 steps) but equals C MuJoCo's on the same modified model (docs/parity.md,
+    finding 10)."""
+    import jax
+    import jax.numpy as jnp
+
+    import mujoco
+
+    from envs.manipspace import prepare_model
+    from envs.scene import FREE_DAMPING, LOCKED_DAMPING, SceneMjx
+
+    with jax.enable_x64(True):
+        env = SceneMjx('scene-play-singletask-task4-v0')
+        ref = env.reference
+        ref.reset(seed=0)
+        u = ref.unwrapped
+        body = u._model.body('button_0').id
+        state = env.state_from_reference(ref)
+        force = np.zeros((u._model.nbody, 6))
+        force[body, 2] = -3.0
+        u._data.xfrc_applied[:] = force
+        state = state.replace(data=state.data.replace(xfrc_applied=jnp.asarray(force)))
+        boxed = prepare_model(u._model, 'jax')  # C MuJoCo with the same model changes
+        d_boxed = mujoco.MjData(boxed)
+        d_boxed.qpos[:], d_boxed.qvel[:], d_boxed.xfrc_applied[:] = u._data.qpos, u._data.qvel, force
+        step = jax.jit(env.step)
+        action = np.zeros(5)
+        for k in range(3):  # press, hold, hold
+            ob, _, _, _, _ = ref.step(action)
+            state = step(state, jnp.asarray(action))
+            d_boxed.ctrl[:] = u._data.ctrl  # the IK targets OGBench computed for this step
+            mujoco.mj_step(boxed, d_boxed, nstep=env.n_substeps)
+            assert np.asarray(state.extras['button_states']).tolist() == [1, 0] == u._cur_button_states.tolist(), k
+            damping = np.asarray(env.step_model(state.extras).dof_damping)[[env.drawer_dof, env.window_dof]]
+            assert damping.tolist() == [FREE_DAMPING, LOCKED_DAMPING]
+            obs = np.asarray(state.obs)
+            button0 = slice(19 + 9 + 2, 19 + 9 + 4)  # q x 120 and qdot of button 0
+            rest = np.ones(obs.size, bool)
+            rest[button0] = False
+            np.testing.assert_allclose(obs[rest], ob[rest], atol=1e-3)
+            q_button = d_boxed.qpos[env.button_qpos[0]]
+            np.testing.assert_allclose(obs[button0][0] / 120.0, q_button, atol=1e-5)
