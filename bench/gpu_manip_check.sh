@@ -7,7 +7,7 @@
 #   cube_single   envs.parity: resets, one-step and open-loop agreement, closed-loop oracle success (200/task)
 #   cube_double   the same
 #   scene         envs.parity: resets, one-step and open-loop agreement
-#   antmaze       envs.parity antmaze-large: resets, one-step and open-loop agreement
+#   antmaze       envs.parity antmaze-large: resets, one-step and open-loop agreement, random-torque rollouts
 #   PARTS="bench_cube cube_single" T_bench_cube=240 bash bench/gpu_manip_check.sh
 # Logs and JSON under $OUT.
 set -o pipefail
@@ -37,6 +37,6 @@ for part in ${PARTS:-bench_cube cube_single bench_ant antmaze cube_double scene}
     cube_single) parity cube_single cube-single-play-singletask-task2-v0 ${!lim:-150} "$CL" ;;
     cube_double) parity cube_double cube-double-play-singletask-task2-v0 ${!lim:-100} "$CL" ;;
     scene) parity scene scene-play-singletask-task2-v0 ${!lim:-90} ;;
-    antmaze) parity antmaze antmaze-large-navigate-singletask-task1-v0 ${!lim:-90} --horizon\ 20 ;;
+    antmaze) parity antmaze antmaze-large-navigate-singletask-task1-v0 ${!lim:-120} "--horizon 20 --rollouts 400 100" ;;
   esac
 done

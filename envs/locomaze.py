@@ -105,11 +105,15 @@ class AntMazeMjx(MjxEnv):
     def is_success(self, d, extras):
         return jnp.linalg.norm(d.qpos[:2] - extras['goal_xy']) <= GOAL_TOLERANCE
 
+    def physics_step(self, d, action):
+        """One control step of the physics: ctrl = action, 5 RK4 steps."""
+        d = d.replace(ctrl=jnp.asarray(action, d.qpos.dtype))
+        return jax.lax.fori_loop(0, self.n_substeps, lambda _, x: mjx.step(self.model, x), d)
+
     def step(self, state: EnvState, action: jax.Array) -> EnvState:
         d, extras = state.data, state.extras
         pre = self.is_success(d, extras)
-        d = d.replace(ctrl=jnp.asarray(action, d.qpos.dtype))
-        d = jax.lax.fori_loop(0, self.n_substeps, lambda _, x: mjx.step(self.model, x), d)
+        d = self.physics_step(d, action)
         success = pre if self.success_timing == 'pre' else self.is_success(d, extras)
         step = state.step + 1
         return EnvState(data=d, obs=self.observation(d.qpos, d.qvel), reward=success.astype(d.qpos.dtype) - 1.0,

@@ -29,6 +29,7 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
+from mujoco import mjx
 
 from envs import registry
 
@@ -112,6 +113,68 @@ def step_agreement(env, states: int, horizon: int, max_warmup: int, seed: int) -
     return {'states': states, 'one_step_max_abs_err': first, 'one_step_mismatches': mismatch, 'open_loop': curve}
 
 
+def smoothed_random_actions(rng: np.random.Generator, n: int, steps: int, size: int, rho: float = 0.9,
+                            sigma: float = 0.5) -> np.ndarray:
+    """(n, steps, size) actions of a fixed stochastic policy: an AR(1) process a_t = rho a_{t-1} +
+    sqrt(1 - rho^2) N(0, sigma^2), clipped to [-1, 1] (smooth random torques for locomotion)."""
+    a = np.zeros((n, steps, size))
+    prev = rng.normal(0, sigma, (n, size))
+    for t in range(steps):
+        prev = rho * prev + np.sqrt(1 - rho * rho) * rng.normal(0, sigma, (n, size))
+        a[:, t] = prev
+    return np.clip(a, -1.0, 1.0)
+
+
+def _locomotion_features(qpos, start_xy, ncon) -> dict:
+    """Per episode: torso displacement, height, uprightness (z of the body z axis) and contact count."""
+    x, y = qpos[:, 4], qpos[:, 5]
+    norm2 = np.sum(qpos[:, 3:7] ** 2, axis=1)
+    return {'displacement': np.linalg.norm(qpos[:, :2] - start_xy, axis=1), 'height': qpos[:, 2],
+            'upright': 1 - 2 * (x * x + y * y) / norm2, 'fallen': (1 - 2 * (x * x + y * y) / norm2 < 0).astype(float),
+            'contacts': np.asarray(ncon, float)}
+
+
+def rollout_statistics(env, episodes: int, steps: int, seed: int) -> dict:
+    """Measurement 4 for locomotion until a policy exists: the same smoothed random torques (one sequence per
+    episode, shared by both) from each env's own reset distribution, `steps` control steps; per feature the
+    two-sample Kolmogorov-Smirnov test of OGBench's vs MJX's distribution over episodes."""
+    import mujoco
+    from scipy.stats import ks_2samp
+
+    rng = np.random.default_rng(seed)
+    actions = smoothed_random_actions(rng, episodes, steps, env.action_size)
+    ref, u = env.reference, env.reference.unwrapped
+    qpos, start, ncon = [], [], []
+    for i in range(episodes):
+        ob, _ = ref.reset(seed=seed + i)
+        start.append(ob[:2].copy())
+        for t in range(steps):  # no termination: the distribution after exactly `steps` steps
+            u.step(actions[i, t])
+        mujoco.mj_forward(u.model, u.data)
+        qpos.append(u.data.qpos.copy()), ncon.append(u.data.ncon)
+    ref_f = _locomotion_features(np.asarray(qpos), np.asarray(start), ncon)
+
+    keys = jax.random.split(jax.random.PRNGKey(seed), episodes)
+    state = jax.jit(jax.vmap(env.reset))(keys)
+    start_m = np.asarray(state.obs[:, :2])
+    step = jax.jit(jax.vmap(env.physics_step))
+    acts = jnp.asarray(actions, state.obs.dtype)
+    data = state.data
+    for t in range(steps):
+        data = step(data, acts[:, t])
+    data = jax.jit(jax.vmap(lambda d: mjx.forward(env.model, d)))(data)
+    con = data._impl.contact
+    mjx_ncon = np.sum(np.asarray(con.dist) < np.asarray(con.includemargin), axis=1)
+    mjx_f = _locomotion_features(np.asarray(data.qpos, np.float64), start_m, mjx_ncon)
+    out = {'episodes': episodes, 'steps': steps, 'policy': 'AR(1) random torques, rho 0.9, sigma 0.5'}
+    for k in ref_f:
+        res = ks_2samp(ref_f[k], mjx_f[k])
+        out[k] = {'ogbench_mean': float(ref_f[k].mean()), 'mjx_mean': float(mjx_f[k].mean()),
+                  'ogbench_std': float(ref_f[k].std()), 'mjx_std': float(mjx_f[k].std()),
+                  'ks': float(res.statistic), 'p': float(res.pvalue)}
+    return out
+
+
 def closed_loop_success(env_id: str, episodes: int, seed: int, workers: int | None = None,
                         noise: float | None = None) -> dict:
     """Part 4 with OGBench's plan oracle, every task of env_id's dataset, both backends."""
@@ -168,6 +231,8 @@ def main(argv=None) -> int:
     p.add_argument('--precision', default='float64', choices=['float32', 'float64'])
     p.add_argument('--closed-loop', type=int, default=0, metavar='N',
                    help='episodes per task of closed-loop success parity with the plan oracle (0: skip)')
+    p.add_argument('--rollouts', type=int, nargs=2, default=[0, 0], metavar=('EPISODES', 'STEPS'),
+                   help='locomotion: distribution parity after STEPS steps of smoothed random torques (0: skip)')
     p.add_argument('--oracle-noise', type=float, nargs='+', default=[0.1],
                    help="plan-oracle noise levels for --closed-loop (OGBench's data collection: 0.1)")
     p.add_argument('--workers', type=int, help='CPU reference workers for --closed-loop')
@@ -198,6 +263,15 @@ def _run(args) -> int:
         print('one step:', out['step']['one_step_max_abs_err'], out['step']['one_step_mismatches'], flush=True)
         print('open loop:', [(c['step'], f"{c['median_max_err']:.2g}", f"{c['max_err']:.2g}")
                              for c in out['step']['open_loop']])
+    if args.rollouts[0]:
+        t0 = time.perf_counter()
+        out['rollouts'] = rollout_statistics(env, args.rollouts[0], args.rollouts[1], args.seed + 20_000)
+        out['rollouts_s'] = round(time.perf_counter() - t0, 1)
+        r = out['rollouts']
+        print(f"rollouts ({r['policy']}, {r['episodes']} episodes x {r['steps']} steps):")
+        for k in ('displacement', 'height', 'upright', 'fallen', 'contacts'):
+            print(f"  {k:<13} ogbench {r[k]['ogbench_mean']:.3f}±{r[k]['ogbench_std']:.3f}  "
+                  f"mjx {r[k]['mjx_mean']:.3f}±{r[k]['mjx_std']:.3f}  KS {r[k]['ks']:.3f} p {r[k]['p']:.3f}", flush=True)
     if args.closed_loop:
         out['closed_loop'] = []
         for noise in args.oracle_noise:
