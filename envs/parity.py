@@ -53,9 +53,16 @@ def observation_blocks(env) -> dict[str, slice]:
     return blocks
 
 
+def seeded_reset(ref, seed: int):
+    """OGBench reset, reproducible: the mazes draw their start-cell noise from NumPy's global generator,
+    which `reset(seed=...)` does not seed."""
+    np.random.seed(seed)
+    return ref.reset(seed=seed)
+
+
 def reset_statistics(env, n: int, seed: int) -> dict:
     ref = env.reference
-    ref_obs = np.stack([ref.reset(seed=seed + i)[0] for i in range(n)])
+    ref_obs = np.stack([seeded_reset(ref, seed + i)[0] for i in range(n)])
     keys = jax.random.split(jax.random.PRNGKey(seed), n)
     mjx_obs = np.asarray(jax.jit(jax.vmap(env.reset))(keys).obs, np.float64)
     m_r, m_m = ref_obs.mean(0), mjx_obs.mean(0)
@@ -81,7 +88,7 @@ def reference_trajectories(env, states: int, horizon: int, max_warmup: int, seed
     ref, rng = env.reference, np.random.default_rng(seed)
     snaps, actions, obs, rewards, successes, terms = [], [], [], [], [], []
     for i in range(states):
-        ref.reset(seed=seed + i)
+        seeded_reset(ref, seed + i)
         for _ in range(int(rng.integers(0, max_warmup + 1))):
             ref.step(rng.uniform(-1, 1, env.action_size))
         snaps.append(env.reference_arrays(ref))
@@ -146,7 +153,7 @@ def rollout_statistics(env, episodes: int, steps: int, seed: int) -> dict:
     ref, u = env.reference, env.reference.unwrapped
     qpos, start, ncon = [], [], []
     for i in range(episodes):
-        ob, _ = ref.reset(seed=seed + i)
+        ob, _ = seeded_reset(ref, seed + i)
         start.append(ob[:2].copy())
         for t in range(steps):  # no termination: the distribution after exactly `steps` steps
             u.step(actions[i, t])
