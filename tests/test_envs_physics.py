@@ -71,11 +71,12 @@ def test_sparse_elliptic_newton_hessian_equals_mjx_dense_one():
 
 def test_ant_rk4_step_with_steep_leg_on_the_floor_matches_c_mujoco():
     """The ant's lower leg touches the floor at 72 degrees from horizontal: MJX's own plane-capsule frame
-    falls back to a fixed tangent there (0.09 m/s off after one RK4 step); with C's frame (envs.physics) one
-    step matches mj_step."""
+    falls back to a fixed tangent there (0.089 m/s off after one RK4 step from this state); with C's frame
+    (envs.physics) the step matches mj_step to 7e-8. (Other states leave up to ~1e-4: docs/parity.md, 14.)"""
     from envs.locomaze import recompile_for_mjx
 
     env = ogbench.make_env_and_datasets('antmaze-large-navigate-singletask-task1-v0', env_only=True)
+    np.random.seed(0)  # OGBench's maze start noise comes from NumPy's global generator; this fixes the state
     env.reset(seed=0)
     u = env.unwrapped
     rng = np.random.default_rng(0)
