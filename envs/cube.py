@@ -90,10 +90,7 @@ class CubeMjx(ManipSpaceMjx):
         return qpos, jnp.asarray(self.task_goal_xyzs, dtype)[task_index]
 
     def initial_state(self, d, extras) -> EnvState:
-        zero = jnp.zeros((), d.qpos.dtype)
-        return EnvState(data=d, obs=self.observation(d, extras), reward=zero, done=jnp.zeros((), bool),
-                        terminated=jnp.zeros((), bool), success=jnp.zeros((), bool), step=jnp.zeros((), jnp.int32),
-                        extras=extras)
+        return EnvState.initial(d, self.observation(d, extras), extras)
 
     def reference_arrays(self, ref_env) -> dict:
         """The OGBench CPU env's current state as numpy arrays (stack several for `state_from_arrays`)."""

@@ -9,6 +9,7 @@ from typing import Any
 
 import flax.struct
 import jax
+import jax.numpy as jnp
 
 
 class EnvState(flax.struct.PyTreeNode):
@@ -20,6 +21,13 @@ class EnvState(flax.struct.PyTreeNode):
     success: jax.Array  # OGBench's info['success'] of the last step
     step: jax.Array  # steps taken in this episode
     extras: dict  # family-specific state (goals, cached success, button states, ...)
+
+    @classmethod
+    def initial(cls, data, obs, extras) -> EnvState:
+        """The state after a reset (or a copied reference state): no reward, not done, step 0."""
+        false = jnp.zeros((), bool)
+        return cls(data=data, obs=obs, reward=jnp.zeros((), obs.dtype), done=false, terminated=false, success=false,
+                   step=jnp.zeros((), jnp.int32), extras=extras)
 
 
 class MjxEnv:

@@ -30,8 +30,8 @@ MAX_GEOM_PAIRS = 16
 MJX_MODEL_CHANGES = {
     'jax': (
         "OGBench's unused 'init_qpos' numeric is deleted (it breaks MJX's reading of its options)",
-        f'numeric max_geom_pairs = {MAX_GEOM_PAIRS}: per collision-function group (capsule-box, sphere-box, ...) '
-        'only the K pairs with the nearest bounding spheres are collided, in each world and substep',
+        (f'numeric max_geom_pairs = {MAX_GEOM_PAIRS}: per collision-function group (capsule-box, sphere-box, '
+         '...) only the K pairs with the nearest bounding spheres are collided, in each world and substep'),
     ),
     'warp': ("OGBench's unused 'init_qpos' numeric is deleted",),
 }
@@ -96,11 +96,8 @@ class AntMazeMjx(MjxEnv):
         qpos = qpos.at[:2].set(xy + jax.random.uniform(k_xy, (2,), dtype, -self.xy_noise, self.xy_noise))
         d = mjx.forward(self.model, mjx.make_data(self.model).replace(qpos=qpos, qvel=qvel))
         extras = {'goal_xy': jnp.asarray(self.task_goal_xy, dtype)[task_index]}
-        zero = jnp.zeros((), dtype)
         # the observation is built from qpos as set: C MuJoCo keeps the unnormalised quaternion in qpos
-        return EnvState(data=d, obs=self.observation(qpos, qvel), reward=zero, done=jnp.zeros((), bool),
-                        terminated=jnp.zeros((), bool), success=jnp.zeros((), bool), step=jnp.zeros((), jnp.int32),
-                        extras=extras)
+        return EnvState.initial(d, self.observation(qpos, qvel), extras)
 
     def is_success(self, d, extras):
         return jnp.linalg.norm(d.qpos[:2] - extras['goal_xy']) <= GOAL_TOLERANCE
@@ -133,10 +130,7 @@ class AntMazeMjx(MjxEnv):
         d = mjx.make_data(self.model).replace(qpos=qpos, qvel=qvel, time=jnp.asarray(a['time'], dtype),
                                               qacc_warmstart=jnp.asarray(a['qacc_warmstart'], dtype))
         d = mjx.forward(self.model, d)
-        zero = jnp.zeros((), dtype)
-        return EnvState(data=d, obs=self.observation(qpos, qvel), reward=zero, done=jnp.zeros((), bool),
-                        terminated=jnp.zeros((), bool), success=jnp.zeros((), bool), step=jnp.zeros((), jnp.int32),
-                        extras={'goal_xy': jnp.asarray(a['goal_xy'], dtype)})
+        return EnvState.initial(d, self.observation(qpos, qvel), {'goal_xy': jnp.asarray(a['goal_xy'], dtype)})
 
     def state_from_reference(self, ref_env) -> EnvState:
         return self.state_from_arrays(self.reference_arrays(ref_env))

@@ -135,10 +135,9 @@ def smoothed_random_actions(rng: np.random.Generator, n: int, steps: int, size: 
 def _locomotion_features(qpos, start_xy, ncon) -> dict:
     """Per episode: torso displacement, height, uprightness (z of the body z axis) and contact count."""
     x, y = qpos[:, 4], qpos[:, 5]
-    norm2 = np.sum(qpos[:, 3:7] ** 2, axis=1)
+    upright = 1 - 2 * (x * x + y * y) / np.sum(qpos[:, 3:7] ** 2, axis=1)
     return {'displacement': np.linalg.norm(qpos[:, :2] - start_xy, axis=1), 'height': qpos[:, 2],
-            'upright': 1 - 2 * (x * x + y * y) / norm2, 'fallen': (1 - 2 * (x * x + y * y) / norm2 < 0).astype(float),
-            'contacts': np.asarray(ncon, float)}
+            'upright': upright, 'fallen': (upright < 0).astype(float), 'contacts': np.asarray(ncon, float)}
 
 
 def rollout_statistics(env, episodes: int, steps: int, seed: int) -> dict:
@@ -183,34 +182,42 @@ def rollout_statistics(env, episodes: int, steps: int, seed: int) -> dict:
 
 
 def closed_loop_success(env_id: str, episodes: int, seed: int, workers: int | None = None,
-                        noise: float | None = None) -> dict:
-    """Part 4 with OGBench's plan oracle, every task of env_id's dataset, both backends."""
+                        noises: tuple[float, ...] | None = None) -> list[dict]:
+    """Part 4 with OGBench's plan oracle, every task of env_id's dataset, both backends, one result per noise
+    level (the backends are built once and reused)."""
     from envs.oracles import NOISE, CubeOraclePolicy
     from vgfm_mjx.evaluation import episode_seeds
     from vgfm_mjx.evaluation.cpu import CPUBackend
     from vgfm_mjx.evaluation.mjx import MJXBackend
 
-    base = env_id.replace(f'-task{registry.task_number(env_id)}', '') if registry.task_number(env_id) else env_id
-    env_ids = [base.replace('-singletask-', f'-singletask-task{t}-') for t in range(1, registry.NUM_TASKS + 1)]
-    noise = NOISE if noise is None else noise
-    seeds = episode_seeds(list(range(len(env_ids))), episodes, eval_round=seed)
     if not env_id.startswith('cube-'):
         raise NotImplementedError(f'--closed-loop drives OGBench cube plan oracles; {env_id} has none from observations yet')
+    base = env_id.replace(f'-task{registry.task_number(env_id)}', '') if registry.task_number(env_id) else env_id
+    env_ids = [base.replace('-singletask-', f'-singletask-task{t}-') for t in range(1, registry.NUM_TASKS + 1)]
+    seeds = episode_seeds(list(range(len(env_ids))), episodes, eval_round=seed)
     mjx_backend = MJXBackend(env_ids, episodes, progress=False)
+    cpu_backend = CPUBackend(env_ids, episodes, workers=workers)
     env = mjx_backend.env
     goals = env.task_goal_xyzs[mjx_backend.task_index]
-    out = {'policy': f'OGBench CubePlanOracle from observations, noise {noise}', 'episodes_per_task': episodes}
-    results, times = {}, {}
-    for name in ('cpu', 'mjx'):
-        t0 = time.perf_counter()
-        backend = CPUBackend(env_ids, episodes, workers=workers) if name == 'cpu' else mjx_backend
-        try:
-            policy = CubeOraclePolicy(env.reference, goals, episodes, noise=noise, seed=seed + (name == 'mjx'))
-            results[name] = backend.run(policy, seeds, jax.random.PRNGKey(seed))
-        finally:
-            if name == 'cpu':
-                backend.close()
-        times[name] = round(time.perf_counter() - t0, 1)
+    out = []
+    try:
+        for noise in (NOISE,) if noises is None else noises:
+            results, times = {}, {}
+            for offset, backend in enumerate((cpu_backend, mjx_backend)):
+                t0 = time.perf_counter()
+                policy = CubeOraclePolicy(env.reference, goals, episodes, noise=noise, seed=seed + offset)
+                results[backend.name] = backend.run(policy, seeds, jax.random.PRNGKey(seed))
+                times[backend.name] = round(time.perf_counter() - t0, 1)
+            out.append({'policy': f'OGBench CubePlanOracle from observations, noise {noise}',
+                        'episodes_per_task': episodes, 'tasks': _success_rows(env_ids, results, episodes),
+                        'seconds': times})
+    finally:
+        cpu_backend.close()
+    return out
+
+
+def _success_rows(env_ids, results, episodes) -> list[dict]:
+    """Per task: both success rates, their difference in standard errors, and the mean episode lengths."""
     rows = []
     for m, env_id_m in enumerate(env_ids):
         sc, sm = results['cpu']['success'][m], results['mjx']['success'][m]
@@ -223,8 +230,7 @@ def closed_loop_success(env_id: str, episodes: int, seed: int, workers: int | No
                      'within_2se': bool(abs(pm - pc) <= 2 * se) if se > 0 else pc == pm,
                      'cpu_mean_length': float(lc.mean()), 'mjx_mean_length': float(lm.mean()),
                      'length_z': float((lm.mean() - lc.mean()) / se_len) if se_len > 0 else 0.0})
-    out.update(tasks=rows, seconds=times)
-    return out
+    return rows
 
 
 def main(argv=None) -> int:
@@ -280,10 +286,9 @@ def _run(args) -> int:
             print(f"  {k:<13} ogbench {r[k]['ogbench_mean']:.3f}±{r[k]['ogbench_std']:.3f}  "
                   f"mjx {r[k]['mjx_mean']:.3f}±{r[k]['mjx_std']:.3f}  KS {r[k]['ks']:.3f} p {r[k]['p']:.3f}", flush=True)
     if args.closed_loop:
-        out['closed_loop'] = []
-        for noise in args.oracle_noise:
-            res = closed_loop_success(args.env_id, args.closed_loop, args.seed, args.workers, noise)
-            out['closed_loop'].append(res)
+        out['closed_loop'] = closed_loop_success(args.env_id, args.closed_loop, args.seed, args.workers,
+                                                 tuple(args.oracle_noise))
+        for res in out['closed_loop']:
             print(f"closed loop ({res['policy']}, {args.closed_loop} episodes per task, seconds {res['seconds']}):")
             print(f"{'task':<40} {'cpu':>6} {'mjx':>6} {'z':>6} {'len cpu':>8} {'len mjx':>8} {'len z':>6}")
             for r in res['tasks']:

@@ -112,8 +112,10 @@ class MJXBackend:
         with self._precision():
             seeds = np.asarray(episode_seeds, np.int64).astype(np.uint32)
             reset_keys = jax.vmap(jax.vmap(jax.random.PRNGKey))(jnp.asarray(seeds))
-            carry = jax.jit(self._start(1))(reset_keys, jnp.asarray(self.task_index))
-            advance = jax.jit(self._advance)
+            if 'host' not in self._compiled:  # reused by later runs
+                self._compiled['host'] = (jax.jit(self._start(1)), jax.jit(self._advance))
+            start, advance = self._compiled['host']
+            carry = start(reset_keys, jnp.asarray(self.task_index))
             for t in range(self.max_episode_steps):
                 active = np.asarray(carry[1])
                 if not active.any():
