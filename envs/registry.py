@@ -25,19 +25,24 @@ def _scene(env_id, **kwargs):
     return SceneMjx(env_id, **kwargs)
 
 
-def _antmaze(env_id, **kwargs):
-    from envs.locomaze import AntMazeMjx
+def _locomaze(cls_name):
+    def make(env_id, **kwargs):
+        from envs import locomaze
 
-    return AntMazeMjx(env_id, **kwargs)
+        return getattr(locomaze, cls_name)(env_id, **kwargs)
+    return make
 
 
-# dataset name (without version) -> constructor. humanoidmaze and antsoccer join as they land.
+# dataset name (without version) -> constructor.
 PORTS = {
     'cube-single-play': _cube,
     'cube-double-play': _cube,
     'scene-play': _scene,
-    'antmaze-large-navigate': _antmaze,
-    'antmaze-giant-navigate': _antmaze,
+    'antmaze-large-navigate': _locomaze('AntMazeMjx'),
+    'antmaze-giant-navigate': _locomaze('AntMazeMjx'),
+    'humanoidmaze-medium-navigate': _locomaze('HumanoidMazeMjx'),
+    'humanoidmaze-large-navigate': _locomaze('HumanoidMazeMjx'),
+    'antsoccer-arena-navigate': _locomaze('AntSoccerMjx'),
 }
 
 

@@ -12,7 +12,9 @@ def test_registry_lists_ports_and_rejects_unknown_ids():
     assert registry.has_port('cube-single-play-singletask-task5-v0')
     assert not registry.has_port('cube-single-play-singletask-task6-v0')
     assert registry.has_port('scene-play-singletask-v0') and registry.has_port('antmaze-giant-navigate-singletask-task3-v0')
-    assert not registry.has_port('humanoidmaze-medium-navigate-singletask-task1-v0')  # not ported yet
+    assert registry.has_port('humanoidmaze-large-navigate-singletask-task5-v0')
+    assert registry.has_port('antsoccer-arena-navigate-singletask-v0')
+    assert not registry.has_port('puzzle-3x3-play-singletask-task1-v0')  # not one of the paper's groups
     with pytest.raises(registry.UnknownEnvError, match='cube-single-play-singletask-task1-v0'):
         registry.make('cube-triple-play-singletask-task1-v0')
 
@@ -26,7 +28,7 @@ def test_resolve_backend():
     with pytest.raises(ValueError, match='unknown eval backend'):
         resolve_backend('gpu', 'cube-single-play-singletask-task2-v0')
     with pytest.raises(ValueError, match='no MJX port'):
-        make_backend('mjx', ['humanoidmaze-medium-navigate-singletask-task1-v0'], 1)
+        make_backend('mjx', ['puzzle-3x3-play-singletask-task1-v0'], 1)
 
 
 @pytest.fixture(scope='module')
