@@ -4,10 +4,12 @@
 #   bench_cube    bench/eval_throughput.py, cube-single task 2: 8 seeds x 50 episodes x T in {1,2,5,10}
 #                 (mjx, sequential, cpu)
 #   bench_ant     the same for antmaze-large task 1 (1000 steps)
+#   bench_humanoid  the same for humanoidmaze-medium task 1 (2000 steps)
 #   cube_single   envs.parity: resets, one-step and open-loop agreement, closed-loop oracle success (200/task)
 #   cube_double   the same
 #   scene         envs.parity: resets, one-step and open-loop agreement
 #   antmaze       envs.parity antmaze-large: resets, one-step and open-loop agreement, random-torque rollouts
+#   humanoid      the same for humanoidmaze-medium task 1;  soccer  the same for antsoccer-arena task 4
 #   PARTS="bench_cube cube_single" T_bench_cube=240 bash bench/gpu_manip_check.sh
 # BENCH_BACKENDS (default "mjx sequential cpu") picks the backends the bench parts time. Logs and JSON under $OUT.
 set -o pipefail
@@ -26,7 +28,7 @@ parity() {  # name, env id, limit, extra args
   timeout $3 python3 -m envs.parity $2 --resets 200 --states 128 --horizon 10 $4 \
     --json $OUT/parity_$1.json 2>&1 | quiet > $OUT/parity_$1.log
   echo "== $1 (rc $?)"; grep -E "^(reset|one step)" $OUT/parity_$1.log | cut -c1-400
-  grep -A7 "^closed loop" $OUT/parity_$1.log
+  grep -A7 -E "^(closed loop|rollouts)" $OUT/parity_$1.log
 }
 CL="--closed-loop 200 --oracle-noise 0.1 0.5 --workers 16"
 for part in ${PARTS:-bench_cube cube_single bench_ant antmaze cube_double scene}; do
@@ -34,9 +36,12 @@ for part in ${PARTS:-bench_cube cube_single bench_ant antmaze cube_double scene}
   case $part in
     bench_cube) bench cube cube-single-play-singletask-task2-v0 ${!lim:-200} ;;
     bench_ant) bench ant antmaze-large-navigate-singletask-task1-v0 ${!lim:-150} ;;
+    bench_humanoid) bench humanoid humanoidmaze-medium-navigate-singletask-task1-v0 ${!lim:-200} ;;
     cube_single) parity cube_single cube-single-play-singletask-task2-v0 ${!lim:-150} "$CL" ;;
     cube_double) parity cube_double cube-double-play-singletask-task2-v0 ${!lim:-100} "$CL" ;;
     scene) parity scene scene-play-singletask-task2-v0 ${!lim:-90} ;;
     antmaze) parity antmaze antmaze-large-navigate-singletask-task1-v0 ${!lim:-120} "--horizon 20 --rollouts 400 100" ;;
+    humanoid) parity humanoid humanoidmaze-medium-navigate-singletask-task1-v0 ${!lim:-120} "--horizon 20 --rollouts 400 100" ;;
+    soccer) parity soccer antsoccer-arena-navigate-singletask-task4-v0 ${!lim:-100} "--horizon 20 --rollouts 400 100" ;;
   esac
 done

@@ -132,12 +132,17 @@ def smoothed_random_actions(rng: np.random.Generator, n: int, steps: int, size: 
     return np.clip(a, -1.0, 1.0)
 
 
-def _locomotion_features(qpos, start_xy, ncon) -> dict:
-    """Per episode: torso displacement, height, uprightness (z of the body z axis) and contact count."""
+def _locomotion_features(env, qpos, start_qpos, ncon) -> dict:
+    """Per episode: torso displacement, height, uprightness (z of the body z axis) and contact count (for
+    antsoccer also the ball's displacement)."""
     x, y = qpos[:, 4], qpos[:, 5]
     upright = 1 - 2 * (x * x + y * y) / np.sum(qpos[:, 3:7] ** 2, axis=1)
-    return {'displacement': np.linalg.norm(qpos[:, :2] - start_xy, axis=1), 'height': qpos[:, 2],
-            'upright': upright, 'fallen': (upright < 0).astype(float), 'contacts': np.asarray(ncon, float)}
+    out = {'displacement': np.linalg.norm(qpos[:, :2] - start_qpos[:, :2], axis=1), 'height': qpos[:, 2],
+           'upright': upright, 'fallen': (upright < 0).astype(float), 'contacts': np.asarray(ncon, float)}
+    ball = getattr(env, 'BALL_XY', None)
+    if ball is not None:
+        out['ball_displacement'] = np.linalg.norm(qpos[:, ball] - start_qpos[:, ball], axis=1)
+    return out
 
 
 def rollout_statistics(env, episodes: int, steps: int, seed: int) -> dict:
@@ -152,17 +157,17 @@ def rollout_statistics(env, episodes: int, steps: int, seed: int) -> dict:
     ref, u = env.reference, env.reference.unwrapped
     qpos, start, ncon = [], [], []
     for i in range(episodes):
-        ob, _ = seeded_reset(ref, seed + i)
-        start.append(ob[:2].copy())
+        seeded_reset(ref, seed + i)
+        start.append(u.data.qpos.copy())
         for t in range(steps):  # no termination: the distribution after exactly `steps` steps
             u.step(actions[i, t])
         mujoco.mj_forward(u.model, u.data)
         qpos.append(u.data.qpos.copy()), ncon.append(u.data.ncon)
-    ref_f = _locomotion_features(np.asarray(qpos), np.asarray(start), ncon)
+    ref_f = _locomotion_features(env, np.asarray(qpos), np.asarray(start), ncon)
 
     keys = jax.random.split(jax.random.PRNGKey(seed), episodes)
     state = jax.jit(jax.vmap(env.reset))(keys)
-    start_m = np.asarray(state.obs[:, :2])
+    start_m = np.asarray(state.data.qpos, np.float64)
     step = jax.jit(jax.vmap(env.physics_step))
     acts = jnp.asarray(actions, state.obs.dtype)
     data = state.data
@@ -171,7 +176,7 @@ def rollout_statistics(env, episodes: int, steps: int, seed: int) -> dict:
     data = jax.jit(jax.vmap(lambda d: mjx.forward(env.model, d)))(data)
     con = data._impl.contact
     mjx_ncon = np.sum(np.asarray(con.dist) < np.asarray(con.includemargin), axis=1)
-    mjx_f = _locomotion_features(np.asarray(data.qpos, np.float64), start_m, mjx_ncon)
+    mjx_f = _locomotion_features(env, np.asarray(data.qpos, np.float64), start_m, mjx_ncon)
     out = {'episodes': episodes, 'steps': steps, 'policy': 'AR(1) random torques, rho 0.9, sigma 0.5'}
     for k in ref_f:
         res = ks_2samp(ref_f[k], mjx_f[k])
@@ -282,8 +287,8 @@ def _run(args) -> int:
         out['rollouts_s'] = round(time.perf_counter() - t0, 1)
         r = out['rollouts']
         print(f"rollouts ({r['policy']}, {r['episodes']} episodes x {r['steps']} steps):")
-        for k in ('displacement', 'height', 'upright', 'fallen', 'contacts'):
-            print(f"  {k:<13} ogbench {r[k]['ogbench_mean']:.3f}±{r[k]['ogbench_std']:.3f}  "
+        for k in (k for k, v in r.items() if isinstance(v, dict)):
+            print(f"  {k:<17} ogbench {r[k]['ogbench_mean']:.3f}±{r[k]['ogbench_std']:.3f}  "
                   f"mjx {r[k]['mjx_mean']:.3f}±{r[k]['mjx_std']:.3f}  KS {r[k]['ks']:.3f} p {r[k]['p']:.3f}", flush=True)
     if args.closed_loop:
         out['closed_loop'] = closed_loop_success(args.env_id, args.closed_loop, args.seed, args.workers,
