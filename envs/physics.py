@@ -32,11 +32,15 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 from mujoco import mjx
+from mujoco.mjx._src import collision_convex as _mjx_collision_convex
 from mujoco.mjx._src import collision_driver as _mjx_collision_driver
 from mujoco.mjx._src import collision_primitive as _mjx_collision_primitive
 from mujoco.mjx._src import forward as _mjx_forward
+from mujoco.mjx._src import math as _mjx_math
+from mujoco.mjx._src import mesh as _mjx_mesh
 from mujoco.mjx._src import solver as _mjx_solver
 from mujoco.mjx._src import support as _mjx_support
+from mujoco.mjx._src.collision_types import GeomInfo as _GeomInfo
 
 
 def implicit_damping(m, d):
@@ -110,3 +114,36 @@ def _plane_capsule(plane, cap):
 
 
 _mjx_collision_driver._COLLISION_FUNC[(mjx.GeomType.PLANE, mjx.GeomType.CAPSULE)] = _plane_capsule
+
+
+def _within_margin(inner, ncon: int):
+    """A sphere/capsule-box collider that also reports contacts within the pair's margin, as C MuJoCo does.
+
+    MJX-JAX's convex colliders (`_sphere_convex`, `_capsule_convex`) return dist = 1 (no contact) unless the
+    geoms overlap, so a contact with 0 < dist < margin, which C MuJoCo creates and the constraint solver acts
+    on, is lost (the ant has margin 0.01 and so do the walls it inherits its defaults to: a leg 6 mm from a
+    wall pushed back in C but not in MJX). Colliding the primitive with its radius grown by the margin finds
+    exactly the pairs with dist < margin; the true dist is then dist + margin and the contact point, the
+    midpoint between the surfaces, moves back by margin / 2 along the normal."""
+
+    def collide(m, d, key, geom):
+        g1, g2 = geom.T
+        margin = m.geom_margin[g1] + m.geom_margin[g2]  # the driver's includemargin for non-<pair> geoms
+        prim = _GeomInfo(d.geom_xpos[g1], d.geom_xmat[g1], m.geom_size[g1].at[:, 0].add(margin))
+        box = _mjx_mesh.box(_GeomInfo(d.geom_xpos[g2], d.geom_xmat[g2], m.geom_size[g2]))
+        box_axes = jax.tree_util.tree_map(lambda x: None, box).replace(pos=0, mat=0, size=0, face=0, vert=0)
+        dist, pos, n = jax.vmap(inner, in_axes=[0, box_axes])(prim, box)
+        dist, pos, n = dist.reshape(-1, ncon), pos.reshape(-1, ncon, 3), n.reshape(-1, ncon, 3)
+        dist = dist + margin[:, None]
+        pos = pos - 0.5 * margin[:, None, None] * n
+        frame = jax.vmap(jax.vmap(_mjx_math.make_frame))(n)
+        return dist.reshape(-1), pos.reshape(-1, 3), frame.reshape(-1, 3, 3)
+
+    collide.ncon = ncon
+    return collide
+
+
+_mjx_collision_driver._COLLISION_FUNC[(mjx.GeomType.SPHERE, mjx.GeomType.BOX)] = _within_margin(
+    _mjx_collision_convex._sphere_convex, 1)
+_mjx_collision_driver._COLLISION_FUNC[(mjx.GeomType.CAPSULE, mjx.GeomType.BOX)] = _within_margin(
+    _mjx_collision_convex._capsule_convex, 2)
