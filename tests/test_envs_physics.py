@@ -94,3 +94,42 @@ def test_ant_rk4_step_with_steep_leg_on_the_floor_matches_c_mujoco():
         dj = jax.jit(mjx.step)(mx, dj)
         mujoco.mj_step(model, d)
         np.testing.assert_allclose(np.asarray(dj.qvel), d.qvel, atol=1e-6)
+
+
+def test_ant_leg_within_the_margin_of_a_wall_gets_c_mujoco_s_contact():
+    """The ant's leg 6 mm from a wall, inside the 0.02 contact margin: C MuJoCo makes a contact and the
+    solver pushes on it; MJX's own capsule-box collider reports none (dist 1) and qacc came out 19.7 off.
+    With envs.physics' margin-aware collider the contact, its distance and qacc match C."""
+    from envs.locomaze import recompile_for_mjx
+
+    env = ogbench.make_env_and_datasets('antmaze-large-navigate-singletask-task1-v0', env_only=True)
+    u = env.unwrapped
+    np.random.seed(3)  # the maze start noise (NumPy's global generator): this state is reproducible
+    env.reset(seed=3)
+    rng = np.random.default_rng(7)
+    q = u.data.qpos.copy()
+    q[:2] = (-1.15, 0.6)  # near the wall block_1_0, whose face is at x = -2
+    u.set_state(q, u.data.qvel.copy())
+    model = u.model
+    wall = model.geom('block_1_0').id
+    margin_contact = None
+    for _ in range(60):
+        env.step(rng.uniform(-1, 1, 8))
+        mujoco.mj_forward(model, u.data)
+        for c in u.data.contact[:u.data.ncon]:
+            if wall in (c.geom1, c.geom2) and 0 < c.dist < c.includemargin:
+                margin_contact = c
+        if margin_contact is not None:
+            break
+    assert margin_contact is not None, 'no leg came within the margin of the wall: pick another start'
+    d = u.data
+    with jax.enable_x64(True):
+        mx = mjx.put_model(recompile_for_mjx(u.fullpath, 'jax'), impl='jax')
+        dj = mjx.make_data(mx).replace(qpos=jnp.asarray(d.qpos), qvel=jnp.asarray(d.qvel), ctrl=jnp.asarray(d.ctrl),
+                                       qacc_warmstart=jnp.asarray(d.qacc_warmstart))
+        dj = jax.jit(mjx.forward)(mx, dj)
+    con = dj._impl.contact
+    geom, dist = np.asarray(con.geom), np.asarray(con.dist)
+    pair = np.flatnonzero((geom[:, 0] == margin_contact.geom1) & (geom[:, 1] == margin_contact.geom2))
+    assert np.min(np.abs(dist[pair] - margin_contact.dist)) < 1e-9
+    np.testing.assert_allclose(np.asarray(dj.qacc), d.qacc, atol=1e-7)
