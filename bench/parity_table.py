@@ -1,0 +1,41 @@
+"""One markdown row per `envs.parity --json` file: reset statistics, one-step and open-loop agreement,
+rollout KS tests and closed-loop success, as in docs/parity.md's per-task table.
+
+  python bench/parity_table.py docs/runs/sweep/*.json
+"""
+
+import json
+import sys
+
+
+def row(r: dict) -> str:
+    cells = [r['env_id'].replace('-singletask', '').replace('-v0', ''), f"{r.get('device', '?')} {r['dtype']}"]
+    res = r.get('reset')
+    cells.append(f"{res['resets']}: {res['max_abs_z']:.2f} / {res['std_ratio_range'][0]:.2f}–"
+                 f"{res['std_ratio_range'][1]:.2f}" if res else '–')
+    step = r.get('step')
+    if step:
+        first, last = step['open_loop'][0], step['open_loop'][-1]
+        bad = sum(step['one_step_mismatches'].values())
+        cells += [f"{step['states']}: {first['median_max_err']:.1g} / {first['max_err']:.1g}",
+                  f"{last['step']}: {last['median_max_err']:.1g}", str(bad)]
+    else:
+        cells += ['–', '–', '–']
+    roll = r.get('rollouts')
+    if roll:
+        tests = {k: v for k, v in roll.items() if isinstance(v, dict)}
+        worst = min(tests, key=lambda k: tests[k]['p'])
+        cells.append(f"{roll['episodes']}×{roll['steps']}: min p {tests[worst]['p']:.2f} ({worst})")
+    else:
+        cells.append('–')
+    loops = r.get('closed_loop') or []
+    cells.append('; '.join(f"{c['policy']}: " + ', '.join(f"{t['cpu_success']:.2f}/{t['mjx_success']:.2f}"
+                                                          for t in c['tasks']) for c in loops) or '–')
+    return '| ' + ' | '.join(cells) + ' |'
+
+
+print('| task | device, dtype | resets: max abs z / std ratios | one step: median / max err | open loop: '
+      'step: median err | reward/success/term. mismatches | rollouts (KS) | closed-loop success cpu/mjx |')
+print('|' + '---|' * 8)
+for path in sys.argv[1:]:
+    print(row(json.load(open(path))))
