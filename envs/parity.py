@@ -60,11 +60,15 @@ def seeded_reset(ref, seed: int):
     return ref.reset(seed=seed)
 
 
-def reset_statistics(env, n: int, seed: int) -> dict:
+def reset_statistics(env, n: int, seed: int, mjx_obs=None) -> dict:
+    """Means, stds and ranges of n initial observations of OGBench's env against the port's (`mjx_obs`: the
+    port's n reset observations if already computed)."""
     ref = env.reference
     ref_obs = np.stack([seeded_reset(ref, seed + i)[0] for i in range(n)])
-    keys = jax.random.split(jax.random.PRNGKey(seed), n)
-    mjx_obs = np.asarray(jax.jit(jax.vmap(env.reset))(keys).obs, np.float64)
+    if mjx_obs is None:
+        keys = jax.random.split(jax.random.PRNGKey(seed), n)
+        mjx_obs = jax.jit(jax.vmap(env.reset))(keys).obs
+    mjx_obs = np.asarray(mjx_obs, np.float64)
     m_r, m_m = ref_obs.mean(0), mjx_obs.mean(0)
     s_r, s_m = ref_obs.std(0, ddof=1), mjx_obs.std(0, ddof=1)
     se = np.sqrt(s_r ** 2 / n + s_m ** 2 / n)
