@@ -172,12 +172,14 @@ def rollout_statistics(env, episodes: int, steps: int, seed: int) -> dict:
     keys = jax.random.split(jax.random.PRNGKey(seed), episodes)
     state = jax.jit(jax.vmap(env.reset))(keys)
     start_m = np.asarray(state.data.qpos, np.float64)
-    step = jax.jit(jax.vmap(env.physics_step))
-    acts = jnp.asarray(actions, state.obs.dtype)
-    data = state.data
-    for t in range(steps):
-        data = step(data, acts[:, t])
-    data = jax.jit(jax.vmap(lambda d: mjx.forward(env.model, d)))(data)
+    step = jax.vmap(env.physics_step)
+
+    @jax.jit
+    def rollout(data, acts):  # all control steps in one program, then the contacts of the final states
+        data = jax.lax.scan(lambda d, a: (step(d, a), None), data, acts)[0]
+        return jax.vmap(lambda d: mjx.forward(env.model, d))(data)
+
+    data = rollout(state.data, jnp.asarray(actions.swapaxes(0, 1), state.obs.dtype))
     con = data._impl.contact
     mjx_ncon = np.sum(np.asarray(con.dist) < np.asarray(con.includemargin), axis=1)
     mjx_f = _locomotion_features(env, np.asarray(data.qpos, np.float64), start_m, mjx_ncon)
