@@ -38,4 +38,5 @@ print('| task | device, dtype | resets: max abs z / std ratios | one step: media
       'step: median err | reward/success/term. mismatches | rollouts (KS) | closed-loop success cpu/mjx |')
 print('|' + '---|' * 8)
 for path in sys.argv[1:]:
-    print(row(json.load(open(path))))
+    with open(path) as f:
+        print(row(json.load(f)))
