@@ -69,7 +69,8 @@ def _dtype():
 
 
 class LocoMazeMjx(MjxEnv):
-    """Shared maze machinery. Agents set `agent_reset` (joint noise), `physics_step` and `observation`."""
+    """Shared maze machinery. Agents set `agent_reset` (joint noise) and `observation`, and may extend
+    `physics_step`."""
 
     max_geom_pairs_default = MAX_GEOM_PAIRS
     drop_sensors = False
@@ -112,7 +113,9 @@ class LocoMazeMjx(MjxEnv):
         raise NotImplementedError
 
     def physics_step(self, d, action):
-        raise NotImplementedError
+        """ctrl = action (MuJoCo clamps it to the ctrlrange), then the frame_skip physics steps."""
+        d = d.replace(ctrl=jnp.asarray(action, d.qpos.dtype))
+        return jax.lax.fori_loop(0, self.n_substeps, lambda _, x: mjx.step(self.model, x), d)
 
     def place(self, qpos, key, task_index):
         """The start xy (OGBench's set_xy after the second base reset)."""
@@ -195,10 +198,6 @@ class AntMazeMjx(LocoMazeMjx):
     def observation(self, d):
         # qpos as integrated: C MuJoCo keeps the unnormalised quaternions of the reset in qpos
         return jnp.concatenate([d.qpos, d.qvel])
-
-    def physics_step(self, d, action):
-        d = d.replace(ctrl=jnp.asarray(action, d.qpos.dtype))
-        return jax.lax.fori_loop(0, self.n_substeps, lambda _, x: mjx.step(self.model, x), d)
 
 
 class AntSoccerMjx(AntMazeMjx):
@@ -298,8 +297,7 @@ class HumanoidMazeMjx(LocoMazeMjx):
                                 com_vel, d.qvel])
 
     def physics_step(self, d, action):
-        d = d.replace(ctrl=jnp.asarray(action, d.qpos.dtype))
-        d = jax.lax.fori_loop(0, self.n_substeps, lambda _, x: mjx.step(self.model, x), d)
+        d = super().physics_step(d, action)
         # mj_step1 of OGBench's DMC-style step: kinematics and com velocities of the new state
         m = self.model
         return mjx.com_vel(m, mjx.com_pos(m, mjx.kinematics(m, d)))
