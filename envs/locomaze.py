@@ -72,7 +72,6 @@ class LocoMazeMjx(MjxEnv):
     """Shared maze machinery. Agents set `agent_reset` (joint noise) and `observation`, and may extend
     `physics_step`."""
 
-    max_geom_pairs_default = MAX_GEOM_PAIRS
     drop_sensors = False
 
     def __init__(self, env_id: str, impl: str = 'jax', success_timing: str = 'pre',
@@ -84,7 +83,7 @@ class LocoMazeMjx(MjxEnv):
         u = ref.unwrapped
         self.reference = ref
         self.max_episode_steps = ref.spec.max_episode_steps
-        k = self.max_geom_pairs_default if max_geom_pairs is None else max_geom_pairs
+        k = MAX_GEOM_PAIRS if max_geom_pairs is None else max_geom_pairs
         self.mj_model = recompile_for_mjx(u.fullpath, impl, k, drop_sensors=self.drop_sensors)
         self.model = mjx.put_model(self.mj_model, impl=impl)
         self.n_substeps = int(u.frame_skip)
@@ -231,7 +230,6 @@ class HumanoidMazeMjx(LocoMazeMjx):
     5 ms per control step (DMC-style stepping: positions, velocities and the subtree COM velocity of the
     observation are those of the new state). Reset: rejection-sampled until no contact, at xy = (0, 0)."""
 
-    max_geom_pairs_default = 16
     drop_sensors = True
     EXTREMITIES = ('left_hand', 'left_foot', 'right_hand', 'right_foot')
     MAX_RESET_TRIES = 64
@@ -243,7 +241,8 @@ class HumanoidMazeMjx(LocoMazeMjx):
         self.extremities = np.array([m.body(n).id for n in self.EXTREMITIES])
         self.hinge_range = np.asarray(m.jnt_range[1:], np.float64)  # joints 1.. are the hinges, in qpos order
         # The reset test runs at xy = (0, 0), 2 m or more from any wall: walls out, all limb pairs in.
-        check = recompile_for_mjx(self.reference.unwrapped.fullpath, self.impl, None, drop_sensors=True, walls_collide=False)
+        check = recompile_for_mjx(self.reference.unwrapped.fullpath, self.impl, None, drop_sensors=True,
+                                  walls_collide=False)
         self.reset_check_model = mjx.put_model(check, impl=self.impl)
 
     def observation_blocks(self) -> dict[str, slice]:

@@ -124,7 +124,10 @@ def _within_margin(inner, ncon: int):
     on, is lost (the ant has margin 0.01 and so do the walls it inherits its defaults to: a leg 6 mm from a
     wall pushed back in C but not in MJX). Colliding the primitive with its radius grown by the margin finds
     exactly the pairs with dist < margin; the true dist is then dist + margin and the contact point, the
-    midpoint between the surfaces, moves back by margin / 2 along the normal."""
+    midpoint between the surfaces, moves back by margin / 2 along the normal. The margin is the sum of the
+    geoms' margins, as the driver's for geoms without an explicit <pair>; <pair> margins are not handled
+    (none of the eight task groups' models has one; in cube and scene every colliding margin is 0, so nothing
+    changes there)."""
 
     def collide(m, d, key, geom):
         g1, g2 = geom.T
