@@ -86,3 +86,139 @@ class CubeOraclePolicy:
             actions[i] = oracle.select_action(ob, info)
         self.step += 1
         return np.clip(actions, -1.0, 1.0).reshape(m, e, 5)
+
+
+# ------------------------------------------------------------------------------------------------- scene
+DRAWER_OPEN_ENOUGH = -0.12  # drawer q (0 closed, -0.16 open) at which a cube fits through its opening
+
+
+class SceneObjects:
+    """Where the scene's buttons, drawer handle and window handle are, as functions of their slide joints,
+    read once from OGBench's compiled model (rigid slides: site position = position at q = 0 + axis * q)."""
+
+    def __init__(self, ref_env):
+        import mujoco
+
+        u = ref_env.unwrapped
+        m = u._model
+        d = mujoco.MjData(m)
+        qadr = {n: int(m.jnt_qposadr[m.joint(n).id]) for n in
+                ('buttonbox_joint_0', 'buttonbox_joint_1', 'drawer_slide', 'window_slide')}
+        sites = {'buttonbox_joint_0': u._button_site_ids[0], 'buttonbox_joint_1': u._button_site_ids[1],
+                 'drawer_slide': u._drawer_site_id, 'window_slide': u._window_site_id}
+        self.origin, self.axis, self.yaw = {}, {}, {}
+        for joint, site in sites.items():
+            d.qpos[:] = m.qpos0
+            mujoco.mj_kinematics(m, d)
+            p0, mat = d.site_xpos[site].copy(), d.site_xmat[site].reshape(3, 3).copy()
+            d.qpos[qadr[joint]] = 0.1
+            mujoco.mj_kinematics(m, d)
+            self.origin[joint], self.axis[joint] = p0, (d.site_xpos[site] - p0) / 0.1
+            self.yaw[joint] = float(np.arctan2(mat[1, 0], mat[0, 0]))  # lie.SO3.compute_yaw_radians
+
+    def site(self, joint: str, q: float) -> np.ndarray:
+        return self.origin[joint] + self.axis[joint] * q
+
+
+def scene_state_from_obs(ob: np.ndarray) -> dict:
+    """Button states and the drawer and window joints from a scene state observation (OGBench's scalers)."""
+    return {'buttons': np.array([int(np.argmax(ob[28:30])), int(np.argmax(ob[32:34]))]),
+            'button_q': np.array([ob[30], ob[34]]) / 120.0, 'drawer': ob[36] / 18.0, 'window': ob[38] / 15.0}
+
+
+class SceneOraclePolicy(CubeOraclePolicy):
+    """OGBench's four scene plan oracles (cube, button, drawer, window) sequenced towards a task's goal, from
+    observations, for closed-loop parity on scene. OGBench collects its scene data with these oracles on random
+    single targets; a task needs a sequence, which this chooses afresh whenever the current plan ends:
+
+    1. the cube, if it is not within 4 cm of its goal. A goal (or a cube) in the drawer first needs the drawer
+       open, which needs it unlocked (button 0 state 1); the cube is then placed where its goal will be once
+       the drawer reaches its goal position;
+    2. the drawer, then the window, to their goal positions, each after pressing its button if it is locked;
+    3. the buttons whose states differ from the goal's.
+
+    Each plan is an OGBench oracle's unchanged keyframes, times, noise and random final effector pose."""
+
+    def __init__(self, ref_env, goals: dict, episodes: int, noise: float = NOISE,
+                 noise_smoothing: float = NOISE_SMOOTHING, seed: int = 0):
+        """goals: per member, 'xyzs' (M, 1, 3), 'buttons' (M, 2), 'drawer' (M,), 'window' (M,)."""
+        from ogbench.manipspace.oracles.plan.button_plan import ButtonPlanOracle
+        from ogbench.manipspace.oracles.plan.drawer_plan import DrawerPlanOracle
+        from ogbench.manipspace.oracles.plan.window_plan import WindowPlanOracle
+
+        super().__init__(ref_env, goals['xyzs'], episodes, noise, noise_smoothing, seed)
+        self.scene_goals = {k: np.asarray(v) for k, v in goals.items()}
+        self.episodes = episodes
+        self.objects = SceneObjects(ref_env)
+        kw = dict(env=ref_env, noise=noise, noise_smoothing=noise_smoothing)
+        self.cube_oracles = self.oracles
+        self.oracles = list(self.cube_oracles)  # the plan each episode follows now
+        self.others = [{'button': ButtonPlanOracle(**kw), 'drawer': DrawerPlanOracle(**kw),
+                        'window': WindowPlanOracle(**kw)} for _ in self.cube_oracles]
+        self.subtasks = [[] for _ in self.cube_oracles]  # the subtasks each episode planned, in order
+
+    def next_subtask(self, ob: np.ndarray, member: int) -> tuple[str, int | float | np.ndarray] | None:
+        """The next subtask towards member's goal, as (kind, target), or None once everything is at its goal."""
+        g = {k: v[member] for k, v in self.scene_goals.items()}
+        s = scene_state_from_obs(ob)
+        cube = ob[19:22] / XYZ_SCALE + XYZ_CENTER
+        goal = g['xyzs'][0]
+        goal_in_drawer = self.in_drawer(goal, g['drawer'])
+        if goal_in_drawer:  # where the goal is now: it moves with the drawer
+            goal = goal + self.objects.axis['drawer_slide'] * (s['drawer'] - g['drawer'])
+        if np.linalg.norm(cube - goal) > GOAL_TOLERANCE:
+            if (goal_in_drawer or self.in_drawer(cube, s['drawer'])) and s['drawer'] > DRAWER_OPEN_ENOUGH:
+                return ('button', 0) if s['buttons'][0] == 0 else ('drawer', -0.16)
+            return 'cube', goal
+        for i, (joint, q) in enumerate((('drawer', s['drawer']), ('window', s['window']))):
+            if abs(q - g[joint]) > GOAL_TOLERANCE / 2:  # aim well inside the success band
+                return ('button', i) if s['buttons'][i] == 0 else (joint, float(g[joint]))
+        for i in range(2):
+            if s['buttons'][i] != g['buttons'][i]:
+                return 'button', i
+        return None
+
+    def in_drawer(self, pos: np.ndarray, drawer_q: float) -> bool:
+        """OGBench's SceneEnv._is_in_drawer, with the drawer at drawer_q."""
+        y = self.objects.site('drawer_slide', drawer_q)[1]
+        return bool(np.all(np.array([0.21, y - 0.27, 0.0]) <= pos) and np.all(pos <= np.array([0.45, y - 0.07, 0.15])))
+
+    def _plan_scene(self, i: int, ob: np.ndarray, info: dict) -> None:
+        member = i // self.episodes
+        sub = self.next_subtask(ob, member)
+        if sub is None:  # done: keep following the finished plan (it holds still)
+            return
+        kind, target = sub
+        self.subtasks[i].append(kind if kind != 'button' else f'button{target}')
+        s = scene_state_from_obs(ob)
+        o = self.objects
+        if kind == 'cube':
+            info = dict(info, **{'privileged/target_block': 0, 'privileged/target_block_pos': target,
+                                 'privileged/target_block_yaw': np.zeros(1)})
+            oracle = self.cube_oracles[i]
+        elif kind == 'button':
+            joint = f'buttonbox_joint_{target}'
+            info = dict(info, **{'privileged/target_button_top_pos': o.site(joint, s['button_q'][target])})
+            oracle = self.others[i]['button']
+        else:
+            joint = f'{kind}_slide'
+            info = dict(info, **{f'privileged/{kind}_handle_pos': o.site(joint, s[kind]),
+                                 f'privileged/{kind}_handle_yaw': np.array([o.yaw[joint]]),
+                                 f'privileged/target_{kind}_handle_pos': o.site(joint, target)})
+            oracle = self.others[i][kind]
+        oracle.reset(ob, info)
+        self.oracles[i] = oracle
+
+    def __call__(self, obs, key=None) -> np.ndarray:
+        obs = np.asarray(obs, np.float64)
+        m, e = obs.shape[:2]
+        flat = obs.reshape(m * e, -1)
+        actions = np.zeros((m * e, 5))
+        for i, ob in enumerate(flat):
+            info = cube_info_from_obs(ob, 1, self.step * self.dt)
+            if not self.started[i] or self.oracles[i].done:
+                self._plan_scene(i, ob, info)
+                self.started[i] = True
+            actions[i] = self.oracles[i].select_action(ob, info)
+        self.step += 1
+        return np.clip(actions, -1.0, 1.0).reshape(m, e, 5)

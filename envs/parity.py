@@ -10,7 +10,7 @@
 3. Open-loop agreement: from those states, the same random action sequence for `horizon` steps; the median
    and max over states of the observation error after each step (contacts make this diverge eventually).
 
-4. Closed-loop success (--closed-loop N): OGBench's plan oracle (envs.oracles), driven from observations,
+4. Closed-loop success (--closed-loop N, cube and scene): OGBench's plan oracles (envs.oracles) from observations,
    runs N episodes of every task of the dataset in OGBench's CPU env (the reference backend) and in the
    MJX port (the mjx backend's host-policy rollout); per task the success rates, their difference in
    standard errors, and the mean episode lengths. With a trained policy: `eval.py --eval-backend cpu|mjx`.
@@ -196,30 +196,36 @@ def closed_loop_success(env_id: str, episodes: int, seed: int, workers: int | No
                         noises: tuple[float, ...] | None = None) -> list[dict]:
     """Part 4 with OGBench's plan oracle, every task of env_id's dataset, both backends, one result per noise
     level (the backends are built once and reused)."""
-    from envs.oracles import NOISE, CubeOraclePolicy
+    from envs.oracles import NOISE, CubeOraclePolicy, SceneOraclePolicy
     from vgfm_mjx.evaluation import episode_seeds
     from vgfm_mjx.evaluation.cpu import CPUBackend
     from vgfm_mjx.evaluation.mjx import MJXBackend
 
-    if not env_id.startswith('cube-'):
-        raise NotImplementedError(f'--closed-loop drives OGBench cube plan oracles; {env_id} has none from observations yet')
+    if not env_id.startswith(('cube-', 'scene-')):
+        raise NotImplementedError(f'--closed-loop drives OGBench manipulation plan oracles (cube, scene); {env_id} has none')
     base = env_id.replace(f'-task{registry.task_number(env_id)}', '') if registry.task_number(env_id) else env_id
     env_ids = [base.replace('-singletask-', f'-singletask-task{t}-') for t in range(1, registry.NUM_TASKS + 1)]
     seeds = episode_seeds(list(range(len(env_ids))), episodes, eval_round=seed)
     mjx_backend = MJXBackend(env_ids, episodes, progress=False)
     cpu_backend = CPUBackend(env_ids, episodes, workers=workers)
     env = mjx_backend.env
-    goals = env.task_goal_xyzs[mjx_backend.task_index]
+    tasks = mjx_backend.task_index
+    goals = env.task_goal_xyzs[tasks]
+    if env_id.startswith('scene-'):
+        goals = {'xyzs': goals, 'buttons': env.task_goal_buttons[tasks], 'drawer': env.task_goal_drawer[tasks],
+                 'window': env.task_goal_window[tasks]}
+    oracle = SceneOraclePolicy if env_id.startswith('scene-') else CubeOraclePolicy
     out = []
     try:
         for noise in (NOISE,) if noises is None else noises:
             results, times = {}, {}
             for offset, backend in enumerate((cpu_backend, mjx_backend)):
                 t0 = time.perf_counter()
-                policy = CubeOraclePolicy(env.reference, goals, episodes, noise=noise, seed=seed + offset)
+                policy = oracle(env.reference, goals, episodes, noise=noise, seed=seed + offset)
                 results[backend.name] = backend.run(policy, seeds, jax.random.PRNGKey(seed))
                 times[backend.name] = round(time.perf_counter() - t0, 1)
-            out.append({'policy': f'OGBench CubePlanOracle from observations, noise {noise}',
+            out.append({'policy': f'OGBench {"scene plan oracles, sequenced" if oracle is SceneOraclePolicy else "CubePlanOracle"} '
+                                  f'from observations, noise {noise}',
                         'episodes_per_task': episodes, 'tasks': _success_rows(env_ids, results, episodes),
                         'seconds': times})
     finally:

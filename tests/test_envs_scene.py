@@ -74,3 +74,32 @@ def test_button_press_toggles_and_unlocks_like_ogbench():
             np.testing.assert_allclose(obs[rest], ob[rest], atol=1e-3)
             q_button = d_boxed.qpos[env.button_qpos[0]]
             np.testing.assert_allclose(obs[button0][0] / 120.0, q_button, atol=1e-5)
+
+
+def test_sequenced_scene_oracle_solves_every_task_in_ogbench():
+    """The scene oracle of envs.oracles (OGBench's four plan oracles, sequenced towards the goal from
+    observations) solves all five tasks in OGBench's CPU env without plan noise, and plans the subtasks
+    each task needs (a failed subtask is retried): task 5 unlocks, opens, loads and closes the drawer, opens the window and relocks both."""
+    import itertools
+
+    import gymnasium
+    import ogbench.manipspace  # noqa: F401
+
+    from envs.oracles import SceneOraclePolicy
+
+    env = gymnasium.make('scene-v0', terminate_at_goal=True, mode='task', max_episode_steps=750)
+    plans = {}
+    for task in range(1, 6):
+        g = env.unwrapped.task_infos[task - 1]['goal']
+        goals = {'xyzs': np.asarray(g['block_xyzs'])[None], 'buttons': np.asarray(g['button_states'])[None],
+                 'drawer': np.array([g['drawer_pos']]), 'window': np.array([g['window_pos']])}
+        policy = SceneOraclePolicy(env, goals, 1, noise=0.0, seed=task)
+        ob, info = env.reset(seed=task, options=dict(task_id=task))
+        for _ in range(750):
+            ob, _, terminated, truncated, info = env.step(policy(ob[None, None])[0, 0])
+            if terminated or truncated:
+                break
+        assert info['success'], (task, policy.subtasks[0])
+        plans[task] = [k for k, _ in itertools.groupby(policy.subtasks[0])]  # a retried subtask counts once
+    assert plans[5] == ['button0', 'drawer', 'cube', 'drawer', 'button1', 'window', 'button0', 'button1']
+    assert plans[1] == ['drawer', 'window']  # unlocked already; the cube starts at its goal
