@@ -150,7 +150,7 @@ class SceneOraclePolicy(CubeOraclePolicy):
         self.scene_goals = {k: np.asarray(v) for k, v in goals.items()}
         self.episodes = episodes
         self.objects = SceneObjects(ref_env)
-        kw = dict(env=ref_env, noise=noise, noise_smoothing=noise_smoothing)
+        kw = {'env': ref_env, 'noise': noise, 'noise_smoothing': noise_smoothing}
         self.cube_oracles = self.oracles
         self.oracles = list(self.cube_oracles)  # the plan each episode follows now
         self.others = [{'button': ButtonPlanOracle(**kw), 'drawer': DrawerPlanOracle(**kw),

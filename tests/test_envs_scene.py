@@ -94,7 +94,7 @@ def test_sequenced_scene_oracle_solves_every_task_in_ogbench():
         goals = {'xyzs': np.asarray(g['block_xyzs'])[None], 'buttons': np.asarray(g['button_states'])[None],
                  'drawer': np.array([g['drawer_pos']]), 'window': np.array([g['window_pos']])}
         policy = SceneOraclePolicy(env, goals, 1, noise=0.0, seed=task)
-        ob, info = env.reset(seed=task, options=dict(task_id=task))
+        ob, info = env.reset(seed=task, options={'task_id': task})
         for _ in range(750):
             ob, _, terminated, truncated, info = env.step(policy(ob[None, None])[0, 0])
             if terminated or truncated:
