@@ -7,7 +7,7 @@
 #   bench_humanoid  the same for humanoidmaze-medium task 1 (2000 steps)
 #   cube_single   envs.parity: resets, one-step and open-loop agreement, closed-loop oracle success (200/task)
 #   cube_double   the same
-#   scene         envs.parity: resets, one-step and open-loop agreement
+#   scene         the same (closed loop: the sequenced scene oracles)
 #   antmaze       envs.parity antmaze-large: resets, one-step and open-loop agreement, random-torque rollouts
 #   humanoid      the same for humanoidmaze-medium task 1;  soccer  the same for antsoccer-arena task 4
 #   PARTS="bench_cube cube_single" T_bench_cube=240 bash bench/gpu_manip_check.sh
@@ -39,7 +39,7 @@ for part in ${PARTS:-bench_cube cube_single bench_ant antmaze cube_double scene}
     bench_humanoid) bench humanoid humanoidmaze-medium-navigate-singletask-task1-v0 ${!lim:-200} ;;
     cube_single) parity cube_single cube-single-play-singletask-task2-v0 ${!lim:-150} "$CL" ;;
     cube_double) parity cube_double cube-double-play-singletask-task2-v0 ${!lim:-100} "$CL" ;;
-    scene) parity scene scene-play-singletask-task2-v0 ${!lim:-90} ;;
+    scene) parity scene scene-play-singletask-task2-v0 ${!lim:-240} "$CL" ;;
     antmaze) parity antmaze antmaze-large-navigate-singletask-task1-v0 ${!lim:-120} "--horizon 20 --rollouts 400 100" ;;
     humanoid) parity humanoid humanoidmaze-medium-navigate-singletask-task1-v0 ${!lim:-120} "--horizon 20 --rollouts 400 100" ;;
     soccer) parity soccer antsoccer-arena-navigate-singletask-task4-v0 ${!lim:-100} "--horizon 20 --rollouts 400 100" ;;
