@@ -157,6 +157,8 @@ class MJXBackend:
                 for c in range(n_chunks):
                     carry = chunk(actor_params, carry, step_keys[c], jnp.int32(c * self.chunk_steps))
                     remaining = int(carry[1].sum())  # the one sync per chunk
+                    bar.set_postfix_str(f'step {min((c + 1) * self.chunk_steps, self.max_episode_steps)}'
+                                        f'/{self.max_episode_steps}', refresh=False)
                     bar.update(total - remaining - bar.n)
                     if remaining == 0:
                         break
