@@ -18,8 +18,9 @@ per world and solver iteration; 20 worlds ran out of 35 GB) and a trace that gro
 (the slow compiles). `_update_gradient_elliptic` computes the same sum, J^T diag(D active) J plus
 J_c^T H_c J_c for every cone, with gathers and one einsum per cone size.
 
-It also replaces MJX's plane-capsule collision frame by C MuJoCo's. Both align the first tangent with the
-capsule axis, but MJX falls back to a fixed axis whenever the axis' projection on the plane is shorter than
+It runs MJX's line search as a while loop (`_line_search_loop`: the same values, and a batch no longer pays
+for all opt.ls_iterations steps). It replaces MJX's plane-capsule collision frame by C MuJoCo's. Both align
+the first tangent with the capsule axis, but MJX falls back to a fixed axis whenever the axis' projection on the plane is shorter than
 0.5 (a capsule steeper than 60 degrees), while C (mjc_PlaneCapsule, then mju_makeFrame) orthogonalises the
 axis whatever its slope. Pyramidal friction cones depend on the tangents, so the ant's steep lower legs on
 the floor got different contact forces (0.2 m/s in one 0.02 s step, docs/parity.md).
@@ -150,3 +151,28 @@ _mjx_collision_driver._COLLISION_FUNC[(mjx.GeomType.SPHERE, mjx.GeomType.BOX)] =
     _mjx_collision_convex._sphere_convex, 1)
 _mjx_collision_driver._COLLISION_FUNC[(mjx.GeomType.CAPSULE, mjx.GeomType.BOX)] = _within_margin(
     _mjx_collision_convex._capsule_convex, 2)
+
+
+def _line_search_loop(cond_fun, body_fun, init_val, max_iter):
+    """MJX's `_while_loop_scan` (the Newton/CG line search, up to opt.ls_iterations steps) as a while loop.
+
+    MJX runs the line search as a `lax.scan` of ls_iterations steps whose body is `lax.cond(not done, step,
+    no-op)`, so that it stays reverse-differentiable. Under `vmap` the batched `cond` becomes a `select` that
+    evaluates the step every time: every Newton iteration of every world costs all 50 line-search steps of
+    OGBench's models, where C MuJoCo needs one to a few. A `while_loop` returns the same values (it stops where
+    the scan turns into no-ops), and a batched one runs until the slowest world of the batch is done. Nothing
+    here differentiates through the physics."""
+
+    def cond(carry):
+        it, val = carry
+        return (it < max_iter) & cond_fun(val)
+
+    def body(carry):
+        it, val = carry
+        return it + 1, body_fun(val)
+
+    return jax.lax.while_loop(cond, body, (jnp.int32(0), init_val))[1]
+
+
+_mjx_while_loop_scan = _mjx_solver._while_loop_scan  # kept for the equality test
+_mjx_solver._while_loop_scan = _line_search_loop

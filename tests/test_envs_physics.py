@@ -133,3 +133,24 @@ def test_ant_leg_within_the_margin_of_a_wall_gets_c_mujoco_s_contact():
     pair = np.flatnonzero((geom[:, 0] == margin_contact.geom1) & (geom[:, 1] == margin_contact.geom2))
     assert np.min(np.abs(dist[pair] - margin_contact.dist)) < 1e-9
     np.testing.assert_allclose(np.asarray(dj.qacc), d.qacc, atol=1e-7)
+
+
+def test_line_search_while_loop_returns_what_mjx_scan_returns():
+    """The while-loop line search gives MJX's scan-with-cond values, batched (each world stopping at its
+    own iteration) and where the iteration cap cuts the loop short."""
+    def cond(v):
+        return v['x'] > 1e-3
+
+    def body(v):
+        return {'x': v['x'] * 0.5, 'n': v['n'] + 1}
+
+    x0 = jnp.array([1.0, 1e-4, 0.3, 1e6])  # 10 steps, none, 9, capped at 12
+    init = {'x': x0, 'n': jnp.zeros(4, jnp.int32)}
+    for fn in (physics._line_search_loop, physics._mjx_while_loop_scan):
+        out = jax.jit(jax.vmap(lambda v, fn=fn: fn(cond, body, v, 12)))(init)
+        assert out['n'].tolist() == [10, 0, 9, 12]
+    ours = jax.vmap(lambda v: physics._line_search_loop(cond, body, v, 12))(init)
+    theirs = jax.vmap(lambda v: physics._mjx_while_loop_scan(cond, body, v, 12))(init)
+    np.testing.assert_array_equal(np.asarray(ours['x']), np.asarray(theirs['x']))
+    from mujoco.mjx._src import solver
+    assert solver._while_loop_scan is physics._line_search_loop
