@@ -149,10 +149,12 @@ def _locomotion_features(env, qpos, start_qpos, ncon) -> dict:
     return out
 
 
-def rollout_statistics(env, episodes: int, steps: int, seed: int) -> dict:
+def rollout_statistics(env, episodes: int, steps: int, seed: int, batch: int = 0) -> dict:
     """Measurement 4 for locomotion until a policy exists: the same smoothed random torques (one sequence per
     episode, shared by both) from each env's own reset distribution, `steps` control steps; per feature the
-    two-sample Kolmogorov-Smirnov test of OGBench's vs MJX's distribution over episodes."""
+    two-sample Kolmogorov-Smirnov test of OGBench's vs MJX's distribution over episodes. batch > 0 runs the
+    MJX episodes in groups of that many worlds, one compiled program for all groups (the results do not
+    depend on it): a way round the CPU runtime's stall of large humanoid batches (docs/parity.md, finding 18)."""
     import mujoco
     from scipy.stats import ks_2samp
 
@@ -179,10 +181,20 @@ def rollout_statistics(env, episodes: int, steps: int, seed: int) -> dict:
         data = jax.lax.scan(lambda d, a: (step(d, a), None), data, acts)[0]
         return jax.vmap(lambda d: mjx.forward(env.model, d))(data)
 
-    data = rollout(state.data, jnp.asarray(actions.swapaxes(0, 1), state.obs.dtype))
-    con = data._impl.contact
-    mjx_ncon = np.sum(np.asarray(con.dist) < np.asarray(con.includemargin), axis=1)
-    mjx_f = _locomotion_features(env, np.asarray(data.qpos, np.float64), start_m, mjx_ncon)
+    acts = jnp.asarray(actions.swapaxes(0, 1), state.obs.dtype)  # (steps, episodes, size)
+    size = episodes if batch <= 0 else min(batch, episodes)
+    groups = -(-episodes // size)
+    pad = lambda x, axis: jnp.concatenate([x, jnp.repeat(jnp.take(x, jnp.array([-1]), axis), groups * size - episodes, axis)], axis)
+    data0, acts = jax.tree.map(lambda x: pad(x, 0), state.data), pad(acts, 1)
+    final_qpos, mjx_ncon = [], []
+    for g in range(groups):
+        sl = slice(g * size, (g + 1) * size)
+        data = rollout(jax.tree.map(lambda x, sl=sl: x[sl], data0), acts[:, sl])
+        con = data._impl.contact
+        mjx_ncon.append(np.sum(np.asarray(con.dist) < np.asarray(con.includemargin), axis=1))
+        final_qpos.append(np.asarray(data.qpos, np.float64))
+    final_qpos, mjx_ncon = np.concatenate(final_qpos)[:episodes], np.concatenate(mjx_ncon)[:episodes]
+    mjx_f = _locomotion_features(env, final_qpos, start_m, mjx_ncon)
     out = {'episodes': episodes, 'steps': steps, 'policy': 'AR(1) random torques, rho 0.9, sigma 0.5'}
     for k in ref_f:
         res = ks_2samp(ref_f[k], mjx_f[k])
@@ -261,6 +273,8 @@ def main(argv=None) -> int:
     p.add_argument('--precision', default='float64', choices=['float32', 'float64'])
     p.add_argument('--closed-loop', type=int, default=0, metavar='N',
                    help='episodes per task of closed-loop success parity with the plan oracle (0: skip)')
+    p.add_argument('--rollout-batch', type=int, default=0, metavar='B',
+                   help='MJX worlds per program in --rollouts (0: all at once; 16 avoids the CPU stall of finding 18)')
     p.add_argument('--rollouts', type=int, nargs=2, default=[0, 0], metavar=('EPISODES', 'STEPS'),
                    help='locomotion: distribution parity after STEPS steps of smoothed random torques (0: skip)')
     p.add_argument('--oracle-noise', type=float, nargs='+', default=[0.1],
@@ -295,7 +309,8 @@ def _run(args) -> int:
                              for c in out['step']['open_loop']])
     if args.rollouts[0]:
         t0 = time.perf_counter()
-        out['rollouts'] = rollout_statistics(env, args.rollouts[0], args.rollouts[1], args.seed + 20_000)
+        out['rollouts'] = rollout_statistics(env, args.rollouts[0], args.rollouts[1], args.seed + 20_000,
+                                             args.rollout_batch)
         out['rollouts_s'] = round(time.perf_counter() - t0, 1)
         r = out['rollouts']
         print(f"rollouts ({r['policy']}, {r['episodes']} episodes x {r['steps']} steps):")
