@@ -10,6 +10,7 @@
 #   scene         the same (closed loop: the sequenced scene oracles)
 #   antmaze       envs.parity antmaze-large: resets, one-step and open-loop agreement, random-torque rollouts
 #   humanoid      the same for humanoidmaze-medium task 1;  soccer  the same for antsoccer-arena task 4
+#   ab_ant, ab_cube  bench/line_search_ab.py at 1600 worlds: MJX's line search against ours, one process
 #   PARTS="bench_cube cube_single" T_bench_cube=240 bash bench/gpu_manip_check.sh
 # BENCH_BACKENDS (default "sequential mjx cpu", the cheap baseline first) picks the backends the bench parts time. Logs and JSON under $OUT.
 set -o pipefail
@@ -30,10 +31,16 @@ parity() {  # name, env id, limit, extra args
   echo "== $1 (rc $?)"; grep -E "^(reset|one step)" $OUT/parity_$1.log | cut -c1-400
   grep -A7 -E "^(closed loop|rollouts)" $OUT/parity_$1.log
 }
+ab() {  # name, env id, limit
+  timeout $3 python3 bench/line_search_ab.py $2 --worlds 1600 --steps 3 2>&1 | quiet > $OUT/line_search_ab_$1.log
+  echo "== ab_$1 (rc $?)"; tail -4 $OUT/line_search_ab_$1.log
+}
 CL="--closed-loop 200 --oracle-noise 0.1 0.5 --workers 16"
 for part in ${PARTS:-bench_cube cube_single bench_ant antmaze cube_double scene}; do
   lim=T_$part
   case $part in
+    ab_ant) ab ant antmaze-large-navigate-singletask-task1-v0 ${!lim:-90} ;;
+    ab_cube) ab cube cube-single-play-singletask-task2-v0 ${!lim:-150} ;;
     bench_cube) bench cube cube-single-play-singletask-task2-v0 ${!lim:-200} ;;
     bench_ant) bench ant antmaze-large-navigate-singletask-task1-v0 ${!lim:-150} ;;
     bench_humanoid) bench humanoid humanoidmaze-medium-navigate-singletask-task1-v0 ${!lim:-200} ;;
