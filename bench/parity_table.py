@@ -1,7 +1,8 @@
-"""One markdown row per `envs.parity --json` file: reset statistics, one-step and open-loop agreement,
-rollout KS tests and closed-loop success, as in docs/parity.md's per-task table.
+"""One markdown row per task from `envs.parity --json` files: reset statistics, one-step and open-loop
+agreement, rollout KS tests and closed-loop success, as in docs/parity.md's per-task table. Files of the
+same task (e.g. a parity sweep and a rollouts sweep) are merged into its row, later files adding their parts.
 
-  python bench/parity_table.py docs/runs/sweep/*.json
+  python bench/parity_table.py docs/runs/sweep/*.json docs/runs/sweep_rollouts/*.json
 """
 
 import json
@@ -37,6 +38,10 @@ def row(r: dict) -> str:
 print('| task | device, dtype | resets: max abs z / std ratios | one step: median / max err | open loop: '
       'step: median err | reward/success/term. mismatches | rollouts (KS) | closed-loop success cpu/mjx |')
 print('|' + '---|' * 8)
+merged: dict[str, dict] = {}
 for path in sys.argv[1:]:
     with open(path) as f:
-        print(row(json.load(f)))
+        r = json.load(f)
+    merged.setdefault(r['env_id'], {}).update({k: v for k, v in r.items() if v is not None})
+for env_id in sorted(merged):
+    print(row(merged[env_id]))
