@@ -32,7 +32,7 @@ parity() {  # name, env id, limit, extra args
   grep -A7 -E "^(closed loop|rollouts)" $OUT/parity_$1.log
 }
 ab() {  # name, env id, limit
-  timeout $3 python3 bench/line_search_ab.py $2 --worlds 1600 --steps 3 2>&1 | quiet > $OUT/line_search_ab_$1.log
+  timeout $3 python3 bench/line_search_ab.py $2 --worlds 1600 --steps ${AB_STEPS:-3} 2>&1 | quiet > $OUT/line_search_ab_$1.log
   echo "== ab_$1 (rc $?)"; tail -4 $OUT/line_search_ab_$1.log
 }
 CL="--closed-loop 200 --oracle-noise 0.1 0.5 --workers 16"
