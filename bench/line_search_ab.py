@@ -33,6 +33,7 @@ def main(argv=None) -> int:
     state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(3), args.worlds))
     actions = jax.random.uniform(jax.random.PRNGKey(1), (args.steps + 1, args.worlds, env.action_size),
                                  minval=-1.0, maxval=1.0)
+    print(f'{args.env_id}, {args.worlds} worlds, {jax.devices()[0].device_kind}', flush=True)
     obs, rows = {}, []
     for name, loop in (('mjx scan', physics._mjx_while_loop_scan), ('while loop', physics._line_search_loop)):
         solver._while_loop_scan = loop
@@ -46,10 +47,8 @@ def main(argv=None) -> int:
         per_step = (time.perf_counter() - t0) / args.steps if jax.block_until_ready(s) is not None else 0.0
         obs[name] = np.asarray(s.obs)
         rows.append((name, first, per_step))
+        print(f'{name:<11} compile+first step {first:7.1f} s   per control step {per_step:8.4f} s', flush=True)
     solver._while_loop_scan = physics._line_search_loop
-    print(f'{args.env_id}, {args.worlds} worlds, {jax.devices()[0].device_kind}')
-    for name, first, per_step in rows:
-        print(f'{name:<11} compile+first step {first:7.1f} s   per control step {per_step:8.4f} s')
     print(f'speed-up {rows[0][2] / rows[1][2]:.2f}x, max obs difference {np.abs(obs["mjx scan"] - obs["while loop"]).max():.1e}')
     return 0
 
