@@ -195,7 +195,8 @@ def rollout_statistics(env, episodes: int, steps: int, seed: int, batch: int = 0
         final_qpos.append(np.asarray(data.qpos, np.float64))
     final_qpos, mjx_ncon = np.concatenate(final_qpos)[:episodes], np.concatenate(mjx_ncon)[:episodes]
     mjx_f = _locomotion_features(env, final_qpos, start_m, mjx_ncon)
-    out = {'episodes': episodes, 'steps': steps, 'policy': 'AR(1) random torques, rho 0.9, sigma 0.5'}
+    out = {'episodes': episodes, 'steps': steps, 'policy': 'AR(1) random torques, rho 0.9, sigma 0.5',
+           'mjx_worlds_per_program': size}
     for k in ref_f:
         res = ks_2samp(ref_f[k], mjx_f[k])
         out[k] = {'ogbench_mean': float(ref_f[k].mean()), 'mjx_mean': float(mjx_f[k].mean()),
@@ -273,8 +274,9 @@ def main(argv=None) -> int:
     p.add_argument('--precision', default='float64', choices=['float32', 'float64'])
     p.add_argument('--closed-loop', type=int, default=0, metavar='N',
                    help='episodes per task of closed-loop success parity with the plan oracle (0: skip)')
-    p.add_argument('--rollout-batch', type=int, default=0, metavar='B',
-                   help='MJX worlds per program in --rollouts (0: all at once; 16 avoids the CPU stall of finding 18)')
+    p.add_argument('--rollout-batch', type=int, metavar='B',
+                   help='MJX worlds per program in --rollouts; 0: all at once (default on a GPU); 16 (default on a '
+                        'CPU) avoids the CPU runtime stall of docs/parity.md finding 18 and is faster there')
     p.add_argument('--rollouts', type=int, nargs=2, default=[0, 0], metavar=('EPISODES', 'STEPS'),
                    help='locomotion: distribution parity after STEPS steps of smoothed random torques (0: skip)')
     p.add_argument('--oracle-noise', type=float, nargs='+', default=[0.1],
@@ -310,7 +312,8 @@ def _run(args) -> int:
     if args.rollouts[0]:
         t0 = time.perf_counter()
         out['rollouts'] = rollout_statistics(env, args.rollouts[0], args.rollouts[1], args.seed + 20_000,
-                                             args.rollout_batch)
+                                             (16 if jax.default_backend() == 'cpu' else 0)
+                                             if args.rollout_batch is None else args.rollout_batch)
         out['rollouts_s'] = round(time.perf_counter() - t0, 1)
         r = out['rollouts']
         print(f"rollouts ({r['policy']}, {r['episodes']} episodes x {r['steps']} steps):")
