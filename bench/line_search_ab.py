@@ -15,11 +15,11 @@ import time
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-import jax  # noqa: E402
-import numpy as np  # noqa: E402
-from mujoco.mjx._src import solver  # noqa: E402
+import jax
+import numpy as np
+from mujoco.mjx._src import solver
 
-from envs import physics, registry  # noqa: E402
+from envs import physics, registry
 
 
 def main(argv=None) -> int:
@@ -44,7 +44,8 @@ def main(argv=None) -> int:
         t0 = time.perf_counter()
         for a in actions[1:]:
             s = step(s, a)
-        per_step = (time.perf_counter() - t0) / args.steps if jax.block_until_ready(s) is not None else 0.0
+        jax.block_until_ready(s)
+        per_step = (time.perf_counter() - t0) / args.steps
         obs[name] = np.asarray(s.obs)
         rows.append((name, first, per_step))
         print(f'{name:<11} compile+first step {first:7.1f} s   per control step {per_step:8.4f} s', flush=True)

@@ -51,6 +51,7 @@ class CubeOraclePolicy:
         self.goals = np.asarray(goals, np.float64)
         self.num_cubes = self.goals.shape[1]
         self.dt = float(ref_env.unwrapped._control_timestep)
+        self.episodes = episodes
         np.random.seed(seed)
         n = self.goals.shape[0] * episodes
         self.oracles = [CubePlanOracle(env=ref_env, noise=noise, noise_smoothing=noise_smoothing) for _ in range(n)]
@@ -72,18 +73,21 @@ class CubeOraclePolicy:
                              'privileged/target_block_yaw': np.zeros(1)})  # cubes are 4-fold symmetric
         oracle.reset(ob, info)
 
+    def _replan(self, i: int, ob: np.ndarray, info: dict) -> None:
+        """Start episode i's next plan (at its reset and whenever its plan has ended)."""
+        self._plan(self.oracles[i], ob, info, self.goals[i // self.episodes])
+
     def __call__(self, obs, key=None) -> np.ndarray:
         obs = np.asarray(obs, np.float64)
         m, e = obs.shape[:2]
         flat = obs.reshape(m * e, -1)
         actions = np.zeros((m * e, 5))
-        for i, (oracle, ob) in enumerate(zip(self.oracles, flat)):
-            goals = self.goals[i // e]
+        for i, ob in enumerate(flat):
             info = cube_info_from_obs(ob, self.num_cubes, self.step * self.dt)
-            if not self.started[i] or oracle.done:
-                self._plan(oracle, ob, info, goals)
+            if not self.started[i] or self.oracles[i].done:
+                self._replan(i, ob, info)
                 self.started[i] = True
-            actions[i] = oracle.select_action(ob, info)
+            actions[i] = self.oracles[i].select_action(ob, info)
         self.step += 1
         return np.clip(actions, -1.0, 1.0).reshape(m, e, 5)
 
@@ -148,7 +152,6 @@ class SceneOraclePolicy(CubeOraclePolicy):
 
         super().__init__(ref_env, goals['xyzs'], episodes, noise, noise_smoothing, seed)
         self.scene_goals = {k: np.asarray(v) for k, v in goals.items()}
-        self.episodes = episodes
         self.objects = SceneObjects(ref_env)
         kw = {'env': ref_env, 'noise': noise, 'noise_smoothing': noise_smoothing}
         self.cube_oracles = self.oracles
@@ -183,7 +186,7 @@ class SceneOraclePolicy(CubeOraclePolicy):
         y = self.objects.site('drawer_slide', drawer_q)[1]
         return bool(np.all(np.array([0.21, y - 0.27, 0.0]) <= pos) and np.all(pos <= np.array([0.45, y - 0.07, 0.15])))
 
-    def _plan_scene(self, i: int, ob: np.ndarray, info: dict) -> None:
+    def _replan(self, i: int, ob: np.ndarray, info: dict) -> None:
         member = i // self.episodes
         sub = self.next_subtask(ob, member)
         if sub is None:  # done: keep following the finished plan (it holds still)
@@ -208,17 +211,3 @@ class SceneOraclePolicy(CubeOraclePolicy):
             oracle = self.others[i][kind]
         oracle.reset(ob, info)
         self.oracles[i] = oracle
-
-    def __call__(self, obs, key=None) -> np.ndarray:
-        obs = np.asarray(obs, np.float64)
-        m, e = obs.shape[:2]
-        flat = obs.reshape(m * e, -1)
-        actions = np.zeros((m * e, 5))
-        for i, ob in enumerate(flat):
-            info = cube_info_from_obs(ob, 1, self.step * self.dt)
-            if not self.started[i] or self.oracles[i].done:
-                self._plan_scene(i, ob, info)
-                self.started[i] = True
-            actions[i] = self.oracles[i].select_action(ob, info)
-        self.step += 1
-        return np.clip(actions, -1.0, 1.0).reshape(m, e, 5)
