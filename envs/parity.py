@@ -184,8 +184,8 @@ def rollout_statistics(env, episodes: int, steps: int, seed: int, batch: int = 0
     acts = jnp.asarray(actions.swapaxes(0, 1), state.obs.dtype)  # (steps, episodes, size)
     size = episodes if batch <= 0 else min(batch, episodes)
     groups = -(-episodes // size)
-    pad = lambda x, axis: jnp.concatenate([x, jnp.repeat(jnp.take(x, jnp.array([-1]), axis), groups * size - episodes, axis)], axis)
-    data0, acts = jax.tree.map(lambda x: pad(x, 0), state.data), pad(acts, 1)
+    idx = np.minimum(np.arange(groups * size), episodes - 1)  # the last group padded with the last episode
+    data0, acts = jax.tree.map(lambda x: x[idx], state.data), acts[:, idx]
     final_qpos, mjx_ncon = [], []
     for g in range(groups):
         sl = slice(g * size, (g + 1) * size)
@@ -225,9 +225,11 @@ def closed_loop_success(env_id: str, episodes: int, seed: int, workers: int | No
     tasks = mjx_backend.task_index
     goals = env.task_goal_xyzs[tasks]
     if env_id.startswith('scene-'):
+        oracle, name = SceneOraclePolicy, 'scene plan oracles, sequenced'
         goals = {'xyzs': goals, 'buttons': env.task_goal_buttons[tasks], 'drawer': env.task_goal_drawer[tasks],
                  'window': env.task_goal_window[tasks]}
-    oracle = SceneOraclePolicy if env_id.startswith('scene-') else CubeOraclePolicy
+    else:
+        oracle, name = CubeOraclePolicy, 'CubePlanOracle'
     out = []
     try:
         for noise in (NOISE,) if noises is None else noises:
@@ -237,8 +239,7 @@ def closed_loop_success(env_id: str, episodes: int, seed: int, workers: int | No
                 policy = oracle(env.reference, goals, episodes, noise=noise, seed=seed + offset)
                 results[backend.name] = backend.run(policy, seeds, jax.random.PRNGKey(seed))
                 times[backend.name] = round(time.perf_counter() - t0, 1)
-            out.append({'policy': f'OGBench {"scene plan oracles, sequenced" if oracle is SceneOraclePolicy else "CubePlanOracle"} '
-                                  f'from observations, noise {noise}',
+            out.append({'policy': f'OGBench {name} from observations, noise {noise}',
                         'episodes_per_task': episodes, 'tasks': _success_rows(env_ids, results, episodes),
                         'seconds': times})
     finally:

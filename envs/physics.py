@@ -20,9 +20,9 @@ J_c^T H_c J_c for every cone, with gathers and one einsum per cone size.
 
 It runs MJX's line search as a while loop (`_line_search_loop`: the same values, and a batch no longer pays
 for all opt.ls_iterations steps). It replaces MJX's plane-capsule collision frame by C MuJoCo's. Both align
-the first tangent with the capsule axis, but MJX falls back to a fixed axis whenever the axis' projection on the plane is shorter than
-0.5 (a capsule steeper than 60 degrees), while C (mjc_PlaneCapsule, then mju_makeFrame) orthogonalises the
-axis whatever its slope. Pyramidal friction cones depend on the tangents, so the ant's steep lower legs on
+the first tangent with the capsule axis, but MJX falls back to a fixed axis whenever the axis' projection on
+the plane is shorter than 0.5 (a capsule steeper than 60 degrees), while C (mjc_PlaneCapsule, then
+mju_makeFrame) orthogonalises the axis whatever its slope. Pyramidal friction cones depend on the tangents, so the ant's steep lower legs on
 the floor got different contact forces (0.2 m/s in one 0.02 s step, docs/parity.md).
 """
 
@@ -174,5 +174,5 @@ def _line_search_loop(cond_fun, body_fun, init_val, max_iter):
     return jax.lax.while_loop(cond, body, (jnp.int32(0), init_val))[1]
 
 
-_mjx_while_loop_scan = _mjx_solver._while_loop_scan  # kept for the equality test
+_mjx_while_loop_scan = _mjx_solver._while_loop_scan  # MJX's own, for the equality test and bench/line_search_ab.py
 _mjx_solver._while_loop_scan = _line_search_loop
