@@ -10,7 +10,8 @@
 #   scene         the same (closed loop: the sequenced scene oracles)
 #   antmaze       envs.parity antmaze-large: resets, one-step and open-loop agreement, random-torque rollouts
 #   humanoid      the same for humanoidmaze-medium task 1;  soccer  the same for antsoccer-arena task 4
-#   ab_ant, ab_cube  bench/line_search_ab.py at 1600 worlds: MJX's line search against ours, one process
+#   ab_ant, ab_cube  bench/line_search_ab.py at 1600 worlds: MJX's line search against ours, one process, and
+#                 the kernel breakdown of one more control step (trace_ab_*.txt)
 #   PARTS="bench_cube cube_single" T_bench_cube=240 bash bench/gpu_manip_check.sh
 # BENCH_BACKENDS (default "sequential mjx cpu", the cheap baseline first) picks the backends the bench parts time. Logs and JSON under $OUT.
 set -o pipefail
@@ -32,8 +33,11 @@ parity() {  # name, env id, limit, extra args
   grep -A7 -E "^(closed loop|rollouts)" $OUT/parity_$1.log
 }
 ab() {  # name, env id, limit
-  timeout $3 python3 bench/line_search_ab.py $2 --worlds 1600 --steps ${AB_STEPS:-3} 2>&1 | quiet > $OUT/line_search_ab_$1.log
+  timeout $3 python3 bench/line_search_ab.py $2 --worlds 1600 --steps ${AB_STEPS:-3} --trace /tmp/trace_$1 2>&1 \
+    | quiet > $OUT/line_search_ab_$1.log
   echo "== ab_$1 (rc $?)"; tail -4 $OUT/line_search_ab_$1.log
+  [ -d /tmp/trace_$1 ] && python3 bench/trace_summary.py /tmp/trace_$1 --top 40 > $OUT/trace_ab_$1.txt 2>&1 \
+    && head -12 $OUT/trace_ab_$1.txt | cut -c1-150
 }
 CL="--closed-loop 200 --oracle-noise 0.1 0.5 --workers 16"
 for part in ${PARTS:-bench_cube cube_single bench_ant antmaze cube_double scene}; do

@@ -4,6 +4,8 @@
 
 Both variants step the same vmapped batch of resets with the same random actions (float64); the script
 prints the compile time, the time per control step and the largest observation difference (0 expected).
+--trace DIR also records a profiler trace of one more control step with the while loop (summarise it with
+bench/trace_summary.py DIR).
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ def main(argv=None) -> int:
     p.add_argument('env_id')
     p.add_argument('--worlds', type=int, default=16)
     p.add_argument('--steps', type=int, default=3, help='timed control steps after the first (compiling) one')
+    p.add_argument('--trace', metavar='DIR', help='profile one control step of the while-loop variant into DIR')
     args = p.parse_args(argv)
     jax.config.update('jax_enable_x64', True)
     env = registry.make(args.env_id)
@@ -50,6 +53,9 @@ def main(argv=None) -> int:
         rows.append((name, first, per_step))
         print(f'{name:<11} compile+first step {first:7.1f} s   per control step {per_step:8.4f} s', flush=True)
     solver._while_loop_scan = physics._line_search_loop
+    if args.trace:
+        with jax.profiler.trace(args.trace):
+            jax.block_until_ready(step(s, actions[0]))
     print(f'speed-up {rows[0][2] / rows[1][2]:.2f}x, max obs difference {np.abs(obs["mjx scan"] - obs["while loop"]).max():.1e}')
     return 0
 
