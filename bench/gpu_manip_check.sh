@@ -8,6 +8,8 @@
 #   cube_single   envs.parity: resets, one-step and open-loop agreement, closed-loop oracle success (200/task)
 #   cube_double   the same
 #   scene         the same (closed loop: the sequenced scene oracles)
+#   cl_cube_single, cl_cube_double, cl_scene  closed-loop success only (all 5 tasks x 200 episodes per noise
+#                 level; CL_NOISE, default "0.1 0.5")
 #   antmaze       envs.parity antmaze-large: resets, one-step and open-loop agreement, random-torque rollouts
 #   humanoid      the same for humanoidmaze-medium task 1;  soccer  the same for antsoccer-arena task 4
 #   ab_ant, ab_cube  bench/line_search_ab.py at 1600 worlds: MJX's line search against ours, one process, and
@@ -39,7 +41,8 @@ ab() {  # name, env id, limit
   [ -d /tmp/trace_$1 ] && python3 bench/trace_summary.py /tmp/trace_$1 --top 40 > $OUT/trace_ab_$1.txt 2>&1 \
     && head -12 $OUT/trace_ab_$1.txt | cut -c1-150
 }
-CL="--closed-loop 200 --oracle-noise 0.1 0.5 --workers 16"
+CL="--closed-loop 200 --oracle-noise ${CL_NOISE:-0.1 0.5} --workers 16"
+CL_ONLY="--resets 0 --states 0 $CL"  # argparse keeps the last value of a flag
 for part in ${PARTS:-bench_cube cube_single bench_ant antmaze cube_double scene}; do
   lim=T_$part
   case $part in
@@ -51,6 +54,9 @@ for part in ${PARTS:-bench_cube cube_single bench_ant antmaze cube_double scene}
     cube_single) parity cube_single cube-single-play-singletask-task2-v0 ${!lim:-150} "$CL" ;;
     cube_double) parity cube_double cube-double-play-singletask-task2-v0 ${!lim:-100} "$CL" ;;
     scene) parity scene scene-play-singletask-task2-v0 ${!lim:-240} "$CL" ;;
+    cl_cube_single) parity cl_cube_single cube-single-play-singletask-task2-v0 ${!lim:-300} "$CL_ONLY" ;;
+    cl_cube_double) parity cl_cube_double cube-double-play-singletask-task2-v0 ${!lim:-300} "$CL_ONLY" ;;
+    cl_scene) parity cl_scene scene-play-singletask-task2-v0 ${!lim:-400} "$CL_ONLY" ;;
     antmaze) parity antmaze antmaze-large-navigate-singletask-task1-v0 ${!lim:-120} "--horizon 20 --rollouts 400 100" ;;
     humanoid) parity humanoid humanoidmaze-medium-navigate-singletask-task1-v0 ${!lim:-120} "--horizon 20 --rollouts 400 100" ;;
     soccer) parity soccer antsoccer-arena-navigate-singletask-task4-v0 ${!lim:-100} "--horizon 20 --rollouts 400 100" ;;
