@@ -196,7 +196,9 @@ def rollout_statistics(env, episodes: int, steps: int, seed: int, batch: int = 0
     final_qpos, mjx_ncon = np.concatenate(final_qpos)[:episodes], np.concatenate(mjx_ncon)[:episodes]
     mjx_f = _locomotion_features(env, final_qpos, start_m, mjx_ncon)
     out = {'episodes': episodes, 'steps': steps, 'policy': 'AR(1) random torques, rho 0.9, sigma 0.5',
-           'mjx_worlds_per_program': size}
+           'mjx_worlds_per_program': size,  # which episodes end upside down (bench/fallen_episodes.py replays them)
+           'fallen_episodes': {'ogbench': np.flatnonzero(ref_f['fallen']).tolist(),
+                               'mjx': np.flatnonzero(mjx_f['fallen']).tolist()}}
     for k in ref_f:
         res = ks_2samp(ref_f[k], mjx_f[k])
         out[k] = {'ogbench_mean': float(ref_f[k].mean()), 'mjx_mean': float(mjx_f[k].mean()),
