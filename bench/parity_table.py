@@ -24,7 +24,7 @@ def row(r: dict) -> str:
         cells += ['–', '–', '–']
     roll = r.get('rollouts')
     if roll:
-        tests = {k: v for k, v in roll.items() if isinstance(v, dict)}
+        tests = {k: v for k, v in roll.items() if isinstance(v, dict) and 'ks' in v}
         worst = min(tests, key=lambda k: tests[k]['p'])
         cells.append(f"{roll['episodes']}×{roll['steps']}: min p {tests[worst]['p']:.2f} ({worst})")
     else:

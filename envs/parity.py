@@ -320,9 +320,10 @@ def _run(args) -> int:
         out['rollouts_s'] = round(time.perf_counter() - t0, 1)
         r = out['rollouts']
         print(f"rollouts ({r['policy']}, {r['episodes']} episodes x {r['steps']} steps):")
-        for k in (k for k, v in r.items() if isinstance(v, dict)):
+        for k in (k for k, v in r.items() if isinstance(v, dict) and 'ks' in v):  # the KS tests
             print(f"  {k:<17} ogbench {r[k]['ogbench_mean']:.3f}±{r[k]['ogbench_std']:.3f}  "
                   f"mjx {r[k]['mjx_mean']:.3f}±{r[k]['mjx_std']:.3f}  KS {r[k]['ks']:.3f} p {r[k]['p']:.3f}", flush=True)
+        print(f"  upside down at the end: episodes {r['fallen_episodes']}", flush=True)
     if args.closed_loop:
         out['closed_loop'] = closed_loop_success(args.env_id, args.closed_loop, args.seed, args.workers,
                                                  tuple(args.oracle_noise))
