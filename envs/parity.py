@@ -323,7 +323,8 @@ def _run(args) -> int:
         for k in (k for k, v in r.items() if isinstance(v, dict) and 'ks' in v):  # the KS tests
             print(f"  {k:<17} ogbench {r[k]['ogbench_mean']:.3f}±{r[k]['ogbench_std']:.3f}  "
                   f"mjx {r[k]['mjx_mean']:.3f}±{r[k]['mjx_std']:.3f}  KS {r[k]['ks']:.3f} p {r[k]['p']:.3f}", flush=True)
-        print(f"  upside down at the end: episodes {r['fallen_episodes']}", flush=True)
+        print('  upside down at the end: ' + ', '.join(f'{side} {len(ep)} (episodes {ep[:8]}{" ..." if len(ep) > 8 else ""})'
+                                                     for side, ep in r['fallen_episodes'].items()), flush=True)
     if args.closed_loop:
         out['closed_loop'] = closed_loop_success(args.env_id, args.closed_loop, args.seed, args.workers,
                                                  tuple(args.oracle_noise))
