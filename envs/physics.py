@@ -18,6 +18,7 @@ per world and solver iteration; 20 worlds ran out of 35 GB) and a trace that gro
 (the slow compiles). `_update_gradient_elliptic` computes the same sum, J^T diag(D active) J plus
 J_c^T H_c J_c for every cone, with gathers and one einsum per cone size.
 
+Face-clipping contact manifolds (box-box) no longer repeat a point (`_manifold_without_duplicates`).
 It runs MJX's line search as a while loop (`_line_search_loop`: the same values, and a batch no longer pays
 for all opt.ls_iterations steps). It replaces MJX's plane-capsule collision frame by C MuJoCo's. Both align
 the first tangent with the capsule axis, but MJX falls back to a fixed axis whenever the axis' projection on
@@ -151,6 +152,28 @@ _mjx_collision_driver._COLLISION_FUNC[(mjx.GeomType.SPHERE, mjx.GeomType.BOX)] =
     _mjx_collision_convex._sphere_convex, 1)
 _mjx_collision_driver._COLLISION_FUNC[(mjx.GeomType.CAPSULE, mjx.GeomType.BOX)] = _within_margin(
     _mjx_collision_convex._capsule_convex, 2)
+
+
+_mjx_create_contact_manifold = _mjx_collision_convex._create_contact_manifold
+
+
+def _manifold_without_duplicates(*args):
+    """MJX's face-clipping contact manifold (box-box and convex-convex face contacts) with repeated points
+    made inactive.
+
+    `_create_contact_manifold` picks four points of the clipped polygon with `_manifold_points`, which
+    returns the same index more than once when fewer than four points are valid. A pad corner pressing on a
+    cube face then gives four identical contacts where C MuJoCo's box-box collider gives one, and four equal
+    constraint rows make the soft contact about four times stiffer (docs/parity.md, finding 23). MJX's own
+    plane-convex and height-field colliders already zero out such repeats; this does the same here, with
+    dist = 1 as MJX marks unused points."""
+    dist, pos, normal = _mjx_create_contact_manifold(*args)
+    same = jnp.all(pos[:, None, :] == pos[None, :, :], axis=-1)
+    repeated = jnp.tril(same, k=-1).any(axis=1)  # equal to an earlier point
+    return jnp.where(repeated, jnp.ones_like(dist), dist), pos, normal
+
+
+_mjx_collision_convex._create_contact_manifold = _manifold_without_duplicates
 
 
 def _line_search_loop(cond_fun, body_fun, init_val, max_iter):

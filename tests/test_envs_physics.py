@@ -154,3 +154,24 @@ def test_line_search_while_loop_returns_what_mjx_scan_returns():
     np.testing.assert_array_equal(np.asarray(ours['x']), np.asarray(theirs['x']))
     from mujoco.mjx._src import solver
     assert solver._while_loop_scan is physics._line_search_loop
+
+
+def test_box_box_manifold_has_no_repeated_points():
+    """A tilted pad whose lowest corner or edge presses on a cube face: C MuJoCo finds 1 or 2 contacts, MJX's
+    face-clipping manifold repeated them to 4 active rows (a stiffer contact); with envs.physics the active
+    MJX contacts are C's in number, at C's depth within 2e-4 (the two colliders measure depth differently)."""
+    for z, n_c in [(0.0375, 2), (0.039, 1), (0.040, 1)]:
+        xml = f"""<mujoco><worldbody>
+        <body><freejoint/><geom type="box" size=".02 .02 .02"/></body>
+        <body pos="0.005 0.003 {z}" euler="12 9 0"><freejoint/><geom type="box" size=".011 .004 .0185"/></body>
+        </worldbody></mujoco>"""
+        m = mujoco.MjModel.from_xml_string(xml)
+        d = mujoco.MjData(m)
+        mujoco.mj_forward(m, d)
+        assert d.ncon == n_c
+        with jax.enable_x64(True):
+            mx = mjx.put_model(m, impl='jax')
+            dist = np.asarray(jax.jit(mjx.forward)(mx, mjx.make_data(mx))._impl.contact.dist)
+        active = np.sort(dist[dist < 0])
+        assert active.size == n_c, (z, dist)
+        np.testing.assert_allclose(active, np.sort([c.dist for c in d.contact[:d.ncon]]), atol=2e-4)
