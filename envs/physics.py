@@ -166,10 +166,14 @@ def _manifold_without_duplicates(*args):
     cube face then gives four identical contacts where C MuJoCo's box-box collider gives one, and four equal
     constraint rows make the soft contact about four times stiffer (docs/parity.md, finding 23). MJX's own
     plane-convex and height-field colliders already zero out such repeats; this does the same here, with
-    dist = 1 as MJX marks unused points."""
+    dist = 1 as MJX marks unused points. It also moves the points from the reference face to the midpoint
+    between the surfaces, where C MuJoCo (and MJX's plane-convex collider) put contact points."""
     dist, pos, normal = _mjx_create_contact_manifold(*args)
     same = jnp.all(pos[:, None, :] == pos[None, :, :], axis=-1)
     repeated = jnp.tril(same, k=-1).any(axis=1)  # equal to an earlier point
+    clipping_norm = args[2]  # the reference face's normal; the points lie on that face
+    n = normal * jnp.sign(normal @ clipping_norm)[:, None]  # the contact normal, turned to the reference side
+    pos = pos + 0.5 * dist[:, None] * n  # half the depth along the contact normal: the midpoint, as in C
     return jnp.where(repeated, jnp.ones_like(dist), dist), pos, normal
 
 

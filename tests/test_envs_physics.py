@@ -159,7 +159,8 @@ def test_line_search_while_loop_returns_what_mjx_scan_returns():
 def test_box_box_manifold_has_no_repeated_points():
     """A tilted pad whose lowest corner or edge presses on a cube face: C MuJoCo finds 1 or 2 contacts, MJX's
     face-clipping manifold repeated them to 4 active rows (a stiffer contact); with envs.physics the active
-    MJX contacts are C's in number, at C's depth within 2e-4 (the two colliders measure depth differently)."""
+    MJX contacts are C's in number, at C's depth within 2e-4 (the two colliders measure depth differently)
+    and at C's points (the midpoint between the surfaces) within 1e-4."""
     for z, n_c in [(0.0375, 2), (0.039, 1), (0.040, 1)]:
         xml = f"""<mujoco><worldbody>
         <body><freejoint/><geom type="box" size=".02 .02 .02"/></body>
@@ -171,7 +172,11 @@ def test_box_box_manifold_has_no_repeated_points():
         assert d.ncon == n_c
         with jax.enable_x64(True):
             mx = mjx.put_model(m, impl='jax')
-            dist = np.asarray(jax.jit(mjx.forward)(mx, mjx.make_data(mx))._impl.contact.dist)
-        active = np.sort(dist[dist < 0])
-        assert active.size == n_c, (z, dist)
-        np.testing.assert_allclose(active, np.sort([c.dist for c in d.contact[:d.ncon]]), atol=2e-4)
+            dx = jax.jit(mjx.forward)(mx, mjx.make_data(mx))
+            dist = np.asarray(dx._impl.contact.dist)
+        on = dist < 0
+        assert on.sum() == n_c, (z, dist)
+        order, c_order = np.argsort(dist[on]), np.argsort([c.dist for c in d.contact[:d.ncon]])
+        np.testing.assert_allclose(dist[on][order], np.array([c.dist for c in d.contact[:d.ncon]])[c_order], atol=2e-4)
+        pos = np.asarray(dx._impl.contact.pos)[on][order]  # the midpoint between the surfaces, as C's
+        np.testing.assert_allclose(pos, np.array([c.pos for c in d.contact[:d.ncon]])[c_order], atol=1e-4)
