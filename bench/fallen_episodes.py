@@ -25,13 +25,7 @@ import mujoco
 import numpy as np
 
 from envs import registry
-from envs.parity import seeded_reset, smoothed_random_actions
-
-
-def upright(qpos):
-    """z of the torso's z axis (as envs.parity's rollout features)."""
-    x, y = qpos[..., 4], qpos[..., 5]
-    return 1 - 2 * (x * x + y * y) / np.sum(qpos[..., 3:7] ** 2, axis=-1)
+from envs.parity import seeded_reset, smoothed_random_actions, torso_upright
 
 
 def main(argv=None) -> int:
@@ -66,7 +60,7 @@ def main(argv=None) -> int:
         return d, d.qpos
 
     mjx_qpos = np.asarray(jax.jit(lambda d: jax.lax.scan(control_step, d, jnp.asarray(acts))[1])(batch))
-    mjx_up = upright(mjx_qpos)  # (steps, K + 1): after each control step
+    mjx_up = torso_upright(mjx_qpos)  # (steps, K + 1): after each control step
 
     # C MuJoCo: OGBench's env, its own step, from the same starts
     ref = env.reference
@@ -80,7 +74,7 @@ def main(argv=None) -> int:
         for t in range(args.steps):
             u.step(acts[t])
             c_qpos[t, k] = u.data.qpos
-    c_up = upright(c_qpos)
+    c_up = torso_upright(c_qpos)
 
     def first_fall(up):
         below = np.flatnonzero(up < 0)

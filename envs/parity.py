@@ -136,11 +136,21 @@ def smoothed_random_actions(rng: np.random.Generator, n: int, steps: int, size: 
     return np.clip(a, -1.0, 1.0)
 
 
+def torso_upright(qpos):
+    """z of the torso's z axis from the root quaternion qpos[..., 3:7] (not necessarily normalised)."""
+    x, y = qpos[..., 4], qpos[..., 5]
+    return 1 - 2 * (x * x + y * y) / np.sum(qpos[..., 3:7] ** 2, axis=-1)
+
+
+def ks_tests(rollouts: dict) -> dict:
+    """The per-feature KS results of a `rollout_statistics` result (its other entries are metadata)."""
+    return {k: v for k, v in rollouts.items() if isinstance(v, dict) and 'ks' in v}
+
+
 def _locomotion_features(env, qpos, start_qpos, ncon) -> dict:
     """Per episode: torso displacement, height, uprightness (z of the body z axis) and contact count (for
     antsoccer also the ball's displacement)."""
-    x, y = qpos[:, 4], qpos[:, 5]
-    upright = 1 - 2 * (x * x + y * y) / np.sum(qpos[:, 3:7] ** 2, axis=1)
+    upright = torso_upright(qpos)
     out = {'displacement': np.linalg.norm(qpos[:, :2] - start_qpos[:, :2], axis=1), 'height': qpos[:, 2],
            'upright': upright, 'fallen': (upright < 0).astype(float), 'contacts': np.asarray(ncon, float)}
     ball = getattr(env, 'BALL_XY', None)
@@ -320,9 +330,9 @@ def _run(args) -> int:
         out['rollouts_s'] = round(time.perf_counter() - t0, 1)
         r = out['rollouts']
         print(f"rollouts ({r['policy']}, {r['episodes']} episodes x {r['steps']} steps):")
-        for k in (k for k, v in r.items() if isinstance(v, dict) and 'ks' in v):  # the KS tests
-            print(f"  {k:<17} ogbench {r[k]['ogbench_mean']:.3f}±{r[k]['ogbench_std']:.3f}  "
-                  f"mjx {r[k]['mjx_mean']:.3f}±{r[k]['mjx_std']:.3f}  KS {r[k]['ks']:.3f} p {r[k]['p']:.3f}", flush=True)
+        for k, t in ks_tests(r).items():
+            print(f"  {k:<17} ogbench {t['ogbench_mean']:.3f}±{t['ogbench_std']:.3f}  "
+                  f"mjx {t['mjx_mean']:.3f}±{t['mjx_std']:.3f}  KS {t['ks']:.3f} p {t['p']:.3f}", flush=True)
         print('  upside down at the end: ' + ', '.join(f'{side} {len(ep)} (episodes {ep[:8]}{" ..." if len(ep) > 8 else ""})'
                                                      for side, ep in r['fallen_episodes'].items()), flush=True)
     if args.closed_loop:

@@ -152,15 +152,14 @@ def test_rollouts_in_groups_equal_rollouts_at_once():
     padded, against all 10 at once), and the same torques give OGBench and MJX statistics of the same kind."""
     import jax
 
-    from envs.parity import rollout_statistics
+    from envs.parity import ks_tests, rollout_statistics
 
     env = make(ANT)
     with jax.enable_x64(True):
         at_once, grouped = (rollout_statistics(env, 10, 3, seed=5, batch=b) for b in (0, 4))
     assert at_once['mjx_worlds_per_program'] == 10 and grouped['mjx_worlds_per_program'] == 4
     assert grouped['fallen_episodes'] == at_once['fallen_episodes']
-    for k, v in at_once.items():
-        if isinstance(v, dict) and 'ks' in v:
-            assert grouped[k]['ogbench_mean'] == v['ogbench_mean']
-            np.testing.assert_allclose([grouped[k]['mjx_mean'], grouped[k]['mjx_std']], [v['mjx_mean'], v['mjx_std']],
-                                       rtol=0, atol=1e-12)
+    for k, v in ks_tests(at_once).items():
+        assert grouped[k]['ogbench_mean'] == v['ogbench_mean']
+        np.testing.assert_allclose([grouped[k]['mjx_mean'], grouped[k]['mjx_std']], [v['mjx_mean'], v['mjx_std']],
+                                   rtol=0, atol=1e-12)
