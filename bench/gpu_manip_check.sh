@@ -12,8 +12,10 @@
 #                 level; CL_NOISE, default "0.1 0.5")
 #   antmaze       envs.parity antmaze-large: resets, one-step and open-loop agreement, random-torque rollouts
 #   humanoid      the same for humanoidmaze-medium task 1;  soccer  the same for antsoccer-arena task 4
-#   ab_ant, ab_cube  bench/line_search_ab.py at 1600 worlds: MJX's line search against ours, one process, and
-#                 the kernel breakdown of one more control step (trace_ab_*.txt)
+#   ab_ant, ab_cube  bench/physics_ab.py --patch line-search at 1600 worlds: MJX's line search against ours, one
+#                 process, and the kernel breakdown of one more control step (trace_ab_*.txt)
+#   kin_cube, kin_scene  bench/physics_ab.py --patch kinematics at 1600 worlds: MJX's fused forward kinematics
+#                 against ours with barriers between tree levels (docs/parity.md finding 24), and the trace
 #   PARTS="bench_cube cube_single" T_bench_cube=240 bash bench/gpu_manip_check.sh
 # BUDGET_S caps the parts' limits so that the whole script ends within it (later parts get what is left).
 # BENCH_BACKENDS (default "sequential mjx cpu", the cheap baseline first) picks the backends the bench parts time. Logs and JSON under $OUT.
@@ -41,21 +43,23 @@ parity() {  # name, env id, limit, extra args
   echo "== $1 (rc $?)"; grep -E "^(reset|one step)" $OUT/parity_$1.log | cut -c1-400
   grep -A7 -E "^(closed loop|rollouts)" $OUT/parity_$1.log
 }
-ab() {  # name, env id, limit
+ab() {  # name, env id, limit, patch
   local lim=$(cap $3); [ $lim -lt 30 ] && { echo "== $1 skipped ($lim s left of BUDGET_S)"; return; }
-  timeout $lim python3 bench/line_search_ab.py $2 --worlds 1600 --steps ${AB_STEPS:-3} --trace /tmp/trace_$1 2>&1 \
-    | quiet > $OUT/line_search_ab_$1.log
-  echo "== ab_$1 (rc $?)"; tail -4 $OUT/line_search_ab_$1.log
-  [ -d /tmp/trace_$1 ] && python3 bench/trace_summary.py /tmp/trace_$1 --top 40 > $OUT/trace_ab_$1.txt 2>&1 \
-    && head -12 $OUT/trace_ab_$1.txt | cut -c1-150
+  timeout $lim python3 bench/physics_ab.py $2 --patch $4 --worlds 1600 --steps ${AB_STEPS:-3} --trace /tmp/trace_$1 \
+    2>&1 | quiet > $OUT/physics_ab_$1.log
+  echo "== $1 (rc $?)"; tail -4 $OUT/physics_ab_$1.log
+  [ -d /tmp/trace_$1 ] && python3 bench/trace_summary.py /tmp/trace_$1 --top 40 > $OUT/trace_$1.txt 2>&1 \
+    && head -12 $OUT/trace_$1.txt | cut -c1-150
 }
 CL="--closed-loop 200 --oracle-noise ${CL_NOISE:-0.1 0.5} --workers 16"
 CL_ONLY="--resets 0 --states 0 $CL"  # argparse keeps the last value of a flag
 for part in ${PARTS:-bench_cube cube_single bench_ant antmaze cube_double scene}; do
   lim=T_$part
   case $part in
-    ab_ant) ab ant antmaze-large-navigate-singletask-task1-v0 ${!lim:-90} ;;
-    ab_cube) ab cube cube-single-play-singletask-task2-v0 ${!lim:-150} ;;
+    ab_ant) ab ab_ant antmaze-large-navigate-singletask-task1-v0 ${!lim:-90} line-search ;;
+    ab_cube) ab ab_cube cube-single-play-singletask-task2-v0 ${!lim:-150} line-search ;;
+    kin_cube) ab kin_cube cube-single-play-singletask-task2-v0 ${!lim:-150} kinematics ;;
+    kin_scene) ab kin_scene scene-play-singletask-task2-v0 ${!lim:-200} kinematics ;;
     bench_cube) bench cube cube-single-play-singletask-task2-v0 ${!lim:-200} ;;
     bench_ant) bench ant antmaze-large-navigate-singletask-task1-v0 ${!lim:-150} ;;
     bench_humanoid) bench humanoid humanoidmaze-medium-navigate-singletask-task1-v0 ${!lim:-200} ;;

@@ -25,6 +25,10 @@ the first tangent with the capsule axis, but MJX falls back to a fixed axis when
 the plane is shorter than 0.5 (a capsule steeper than 60 degrees), while C (mjc_PlaneCapsule, then
 mju_makeFrame) orthogonalises the axis whatever its slope. Pyramidal friction cones depend on the tangents, so the ant's steep lower legs on
 the floor got different contact forces (0.2 m/s in one 0.02 s step, docs/parity.md).
+
+It also keeps XLA from fusing forward kinematics across levels of the body tree (`_body_tree_with_barriers`):
+for the UR5e + Robotiq chain (16 levels) XLA's loop fusion recomputed every parent pose in every child,
+and kinematics took 90% of a physics substep (docs/parity.md, finding 24).
 """
 
 from __future__ import annotations
@@ -40,6 +44,7 @@ from mujoco.mjx._src import collision_primitive as _mjx_collision_primitive
 from mujoco.mjx._src import forward as _mjx_forward
 from mujoco.mjx._src import math as _mjx_math
 from mujoco.mjx._src import mesh as _mjx_mesh
+from mujoco.mjx._src import scan as _mjx_scan
 from mujoco.mjx._src import solver as _mjx_solver
 from mujoco.mjx._src import support as _mjx_support
 from mujoco.mjx._src.collision_types import GeomInfo as _GeomInfo
@@ -201,5 +206,29 @@ def _line_search_loop(cond_fun, body_fun, init_val, max_iter):
     return jax.lax.while_loop(cond, body, (jnp.int32(0), init_val))[1]
 
 
-_mjx_while_loop_scan = _mjx_solver._while_loop_scan  # MJX's own, for the equality test and bench/line_search_ab.py
+_mjx_while_loop_scan = _mjx_solver._while_loop_scan  # MJX's own, for the equality test and bench/physics_ab.py
 _mjx_solver._while_loop_scan = _line_search_loop
+
+
+_mjx_body_tree = _mjx_scan.body_tree  # MJX's own, for bench/kinematics_barrier_ab.py
+
+
+def _body_tree_with_barriers(m, f, in_types, out_types, *args, reverse=False):
+    """MJX's `scan.body_tree`, with an optimization barrier on the carry of forward kinematics.
+
+    `smooth.kinematics` passes each body's world position and orientation to its children through the body
+    tree, one group of bodies per level. XLA fuses these levels into loop fusions that recompute a parent's pose
+    in each of its consumers, so the work grows steeply with the depth of the tree. For the manipulation arm
+    (16 levels) this made one vmapped `kinematics` of 32 worlds take 294 ms on the CPU, against 1.9 ms with a
+    barrier between levels, and it was 90% of a physics substep (279 ms -> 27 ms); results agree to 1e-15.
+    Only kinematics gets the barrier: on the ant (4 levels) barriers in every body-tree scan were slower."""
+    if getattr(f, '__qualname__', '') == 'kinematics.<locals>.fn':
+        inner = f
+
+        def f(carry, *xs):
+            return inner(None if carry is None else jax.lax.optimization_barrier(carry), *xs)
+
+    return _mjx_body_tree(m, f, in_types, out_types, *args, reverse=reverse)
+
+
+_mjx_scan.body_tree = _body_tree_with_barriers

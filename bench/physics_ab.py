@@ -1,11 +1,14 @@
-"""A/B of MJX's line search: MJX's scan-with-cond against envs.physics' while loop, in one process.
+"""A/B of one of envs.physics' replacements of MJX pieces against MJX's own, in one process.
 
-  python bench/line_search_ab.py antmaze-large-navigate-singletask-task1-v0 --worlds 16 --steps 3
+  python bench/physics_ab.py cube-single-play-singletask-task2-v0 --patch kinematics --worlds 16 --steps 3
 
+--patch line-search: MJX's line search (a scan of lax.cond) against envs.physics' while loop;
+--patch kinematics: MJX's body-tree scan in forward kinematics against the one with optimization barriers
+between tree levels (docs/parity.md, findings 21 and 24).
 Both variants step the same vmapped batch of resets with the same random actions (float64); the script
-prints the compile time, the time per control step and the largest observation difference (0 expected).
---trace DIR also records a profiler trace of one more control step with the while loop (summarise it with
-bench/trace_summary.py DIR).
+prints the compile time, the time per control step and the largest observation difference (0 or rounding
+expected). --trace DIR also records a profiler trace of one more control step with envs.physics' version
+(summarise it with bench/trace_summary.py DIR).
 """
 
 from __future__ import annotations
@@ -19,17 +22,25 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import jax
 import numpy as np
-from mujoco.mjx._src import solver
+from mujoco.mjx._src import scan, solver
 
 from envs import physics, registry
+
+PATCHES = {  # name: (module, attribute, [(label, MJX's own), (label, envs.physics')])
+    'line-search': (solver, '_while_loop_scan',
+                    [('mjx scan', physics._mjx_while_loop_scan), ('while loop', physics._line_search_loop)]),
+    'kinematics': (scan, 'body_tree',
+                   [('mjx fused', physics._mjx_body_tree), ('barriers', physics._body_tree_with_barriers)]),
+}
 
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument('env_id')
+    p.add_argument('--patch', choices=sorted(PATCHES), default='line-search')
     p.add_argument('--worlds', type=int, default=16)
     p.add_argument('--steps', type=int, default=3, help='timed control steps after the first (compiling) one')
-    p.add_argument('--trace', metavar='DIR', help='profile one control step of the while-loop variant into DIR')
+    p.add_argument('--trace', metavar='DIR', help="profile one control step of envs.physics' variant into DIR")
     args = p.parse_args(argv)
     jax.config.update('jax_enable_x64', True)
     env = registry.make(args.env_id)
@@ -38,9 +49,10 @@ def main(argv=None) -> int:
                                  minval=-1.0, maxval=1.0)
     print(f'{args.env_id}, {args.worlds} worlds, {jax.devices()[0].device_kind}', flush=True)
     obs, rows = {}, []
-    for name, loop in (('mjx scan', physics._mjx_while_loop_scan), ('while loop', physics._line_search_loop)):
-        solver._while_loop_scan = loop
-        step = jax.jit(jax.vmap(env.step))  # a fresh jit: the loop is picked at trace time
+    module, attr, variants = PATCHES[args.patch]
+    for name, fn in variants:
+        setattr(module, attr, fn)
+        step = jax.jit(jax.vmap(env.step))  # a fresh jit: the variant is picked at trace time
         t0 = time.perf_counter()
         s = jax.block_until_ready(step(state, actions[0]))
         first = time.perf_counter() - t0
@@ -52,11 +64,13 @@ def main(argv=None) -> int:
         obs[name] = np.asarray(s.obs)
         rows.append((name, first, per_step))
         print(f'{name:<11} compile+first step {first:7.1f} s   per control step {per_step:8.4f} s', flush=True)
-    solver._while_loop_scan = physics._line_search_loop
+    setattr(module, attr, variants[-1][1])
     if args.trace:
         with jax.profiler.trace(args.trace):
             jax.block_until_ready(step(s, actions[0]))
-    print(f'speed-up {rows[0][2] / rows[1][2]:.2f}x, max obs difference {np.abs(obs["mjx scan"] - obs["while loop"]).max():.1e}')
+    (base, _), (ours, _) = variants
+    print(f'{args.patch}: speed-up {rows[0][2] / rows[1][2]:.2f}x, '
+          f'max obs difference {np.abs(obs[base] - obs[ours]).max():.1e}')
     return 0
 
 
