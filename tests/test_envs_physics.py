@@ -180,3 +180,40 @@ def test_box_box_manifold_has_no_repeated_points():
         np.testing.assert_allclose(dist[on][order], np.array([c.dist for c in d.contact[:d.ncon]])[c_order], atol=2e-4)
         pos = np.asarray(dx._impl.contact.pos)[on][order]  # the midpoint between the surfaces, as C's
         np.testing.assert_allclose(pos, np.array([c.pos for c in d.contact[:d.ncon]])[c_order], atol=1e-4)
+
+
+def test_kinematics_has_barriers_between_tree_levels_and_mjx_values():
+    """Forward kinematics of the manipulation arm with envs.physics' barriers: the barrier is in the
+    program (so a renamed MJX function cannot silently drop it), only in kinematics, and on random joint
+    positions the poses are those of MJX's own fused kinematics, and C MuJoCo's body and site positions."""
+    from mujoco.mjx._src import scan
+
+    env = ogbench.make_env_and_datasets('cube-single-play-singletask-task2-v0', env_only=True)
+    env.reset(seed=0)
+    model = prepare_model(env.unwrapped._model, 'jax')
+    assert scan.body_tree is physics._body_tree_with_barriers
+    rng = np.random.default_rng(0)
+    with jax.enable_x64(True):
+        mx = mjx.put_model(model, impl='jax')
+        d0 = mjx.make_data(mx)
+        kin = jax.jit(jax.vmap(lambda q: mjx.kinematics(mx, d0.replace(qpos=q))))
+        assert 'optimization_barrier' in kin.lower(jnp.zeros((2, model.nq))).as_text()
+        com = jax.jit(lambda d: mjx.com_pos(mx, d))
+        assert 'optimization_barrier' not in com.lower(d0).as_text()
+        qpos = np.tile(model.qpos0, (4, 1))
+        qpos[:, :6] += rng.uniform(-1.0, 1.0, (4, 6))  # arm joints
+        qpos[:, -7:-4] += rng.uniform(-0.1, 0.1, (4, 3))  # the cube's free joint position
+        out = kin(jnp.asarray(qpos))
+        try:
+            scan.body_tree = physics._mjx_body_tree
+            fused = jax.jit(jax.vmap(lambda q: mjx.kinematics(mx, d0.replace(qpos=q))))(jnp.asarray(qpos))
+        finally:
+            scan.body_tree = physics._body_tree_with_barriers
+        for name in ('xpos', 'xquat', 'xmat', 'geom_xpos', 'geom_xmat', 'site_xpos', 'site_xmat'):
+            np.testing.assert_allclose(np.asarray(getattr(out, name)), np.asarray(getattr(fused, name)), atol=1e-13)
+        for i in range(4):
+            d = mujoco.MjData(model)
+            d.qpos[:] = qpos[i]
+            mujoco.mj_kinematics(model, d)
+            np.testing.assert_allclose(np.asarray(out.xpos[i]), d.xpos, atol=1e-12)
+            np.testing.assert_allclose(np.asarray(out.site_xpos[i]), d.site_xpos, atol=1e-12)
