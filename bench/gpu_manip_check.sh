@@ -14,6 +14,7 @@
 #   humanoid      the same for humanoidmaze-medium task 1;  soccer  the same for antsoccer-arena task 4
 #   ab_ant, ab_cube  bench/physics_ab.py --patch line-search at 1600 worlds: MJX's line search against ours, one
 #                 process, and the kernel breakdown of one more control step (trace_ab_*.txt)
+#   als_cube      bench/physics_ab.py --patch active-line-search at 1600 worlds (docs/parity.md finding 25)
 #   kin_cube, kin_scene  bench/physics_ab.py --patch kinematics at 1600 worlds: MJX's fused forward kinematics
 #                 against ours with barriers between tree levels (docs/parity.md finding 24), and the trace
 #   PARTS="bench_cube cube_single" T_bench_cube=240 bash bench/gpu_manip_check.sh
@@ -58,6 +59,7 @@ for part in ${PARTS:-bench_cube cube_single bench_ant antmaze cube_double scene}
   case $part in
     ab_ant) ab ab_ant antmaze-large-navigate-singletask-task1-v0 ${!lim:-90} line-search ;;
     ab_cube) ab ab_cube cube-single-play-singletask-task2-v0 ${!lim:-150} line-search ;;
+    als_cube) ab als_cube cube-single-play-singletask-task2-v0 ${!lim:-150} active-line-search ;;
     kin_cube) ab kin_cube cube-single-play-singletask-task2-v0 ${!lim:-150} kinematics ;;
     kin_scene) ab kin_scene scene-play-singletask-task2-v0 ${!lim:-200} kinematics ;;
     bench_cube) bench cube cube-single-play-singletask-task2-v0 ${!lim:-200} ;;

@@ -3,8 +3,10 @@
   python bench/physics_ab.py cube-single-play-singletask-task2-v0 --patch kinematics --worlds 16 --steps 3
 
 --patch line-search: MJX's line search (a scan of lax.cond) against envs.physics' while loop;
+--patch active-line-search: the line search run for every world of the batch against only for the worlds whose
+Newton solve is still going;
 --patch kinematics: MJX's body-tree scan in forward kinematics against the one with optimization barriers
-between tree levels (docs/parity.md, findings 21 and 24).
+between tree levels (docs/parity.md, findings 21, 25 and 24).
 Both variants step the same vmapped batch of resets with the same random actions (float64); the script
 prints the compile time, the time per control step and the largest observation difference (0 or rounding
 expected). --trace DIR also records a profiler trace of one more control step with envs.physics' version
@@ -29,6 +31,8 @@ from envs import physics, registry
 PATCHES = {  # name: (module, attribute, [(label, MJX's own), (label, envs.physics')])
     'line-search': (solver, '_while_loop_scan',
                     [('mjx scan', physics._mjx_while_loop_scan), ('while loop', physics._line_search_loop)]),
+    'active-line-search': (solver, '_linesearch', [('all worlds', physics._mjx_linesearch),
+                                                   ('active', physics._linesearch_of_active_worlds)]),
     'kinematics': (scan, 'body_tree',
                    [('mjx fused', physics._mjx_body_tree), ('barriers', physics._body_tree_with_barriers)]),
 }

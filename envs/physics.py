@@ -185,6 +185,9 @@ def _manifold_without_duplicates(*args):
 _mjx_collision_convex._create_contact_manifold = _manifold_without_duplicates
 
 
+_active_worlds = []  # while _linesearch_of_active_worlds traces MJX's line search: whether the world is still solving
+
+
 def _line_search_loop(cond_fun, body_fun, init_val, max_iter):
     """MJX's `_while_loop_scan` (the Newton/CG line search, up to opt.ls_iterations steps) as a while loop.
 
@@ -193,11 +196,13 @@ def _line_search_loop(cond_fun, body_fun, init_val, max_iter):
     evaluates the step every time: every Newton iteration of every world costs all 50 line-search steps of
     OGBench's models, where C MuJoCo needs one to a few. A `while_loop` returns the same values (it stops where
     the scan turns into no-ops), and a batched one runs until the slowest world of the batch is done. Nothing
-    here differentiates through the physics."""
+    here differentiates through the physics. Inside `_linesearch_of_active_worlds` it also stops at once for
+    worlds whose Newton solve has already ended."""
+    active = _active_worlds[-1] if _active_worlds else True
 
     def cond(carry):
         it, val = carry
-        return (it < max_iter) & cond_fun(val)
+        return active & (it < max_iter) & cond_fun(val)
 
     def body(carry):
         it, val = carry
@@ -206,6 +211,35 @@ def _line_search_loop(cond_fun, body_fun, init_val, max_iter):
     return jax.lax.while_loop(cond, body, (jnp.int32(0), init_val))[1]
 
 
+_mjx_linesearch = _mjx_solver._linesearch
+
+
+def _linesearch_of_active_worlds(m, d, ctx):
+    """MJX's Newton line search, run only for worlds whose Newton solve is still going.
+
+    Batched, MJX's solver `while_loop` keeps applying its body to the worlds that have converged, until the
+    slowest world of the batch is done, and throws those results away. In the body, the line search of a
+    converged world works on a search direction of rounding noise, never meets its acceptance test and runs
+    all 50 ls_iterations; one such world makes the whole batch's line-search loop run 50 times. In
+    cube-single with 16 worlds the line search ran 4.5-10 iterations on average and 50 at most, against
+    0.1-0.6 and at most 4 for the same env stepped alone (docs/parity.md, finding 25). `active` is the
+    negation of MJX's own stopping test in `solver.solve` (iterations, improvement, gradient), evaluated on
+    the state the body receives, so the worlds that are still solving get exactly the values as before."""
+    if m.opt.iterations == 1:  # MJX then calls the body once, without its stopping test
+        return _mjx_linesearch(m, d, ctx)
+    improvement = _mjx_solver._rescale(m, d, ctx.prev_cost - ctx.cost)
+    gradient = _mjx_solver._rescale(m, d, _mjx_math.norm(ctx.grad))
+    done = ctx.solver_niter >= m.opt.iterations
+    done |= improvement < m.opt.tolerance
+    done |= gradient < m.opt.tolerance
+    _active_worlds.append(~done)
+    try:
+        return _mjx_linesearch(m, d, ctx)
+    finally:
+        _active_worlds.pop()
+
+
+_mjx_solver._linesearch = _linesearch_of_active_worlds
 _mjx_while_loop_scan = _mjx_solver._while_loop_scan  # MJX's own, for the equality test and bench/physics_ab.py
 _mjx_solver._while_loop_scan = _line_search_loop
 

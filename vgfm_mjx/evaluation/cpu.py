@@ -42,8 +42,14 @@ class CPUBackend:
             self._conns.append(parent)
             self._procs.append(proc)
         limits = []
-        for conn in self._conns:
-            status, payload = conn.recv()
+        for conn, proc in zip(self._conns, self._procs):
+            try:
+                status, payload = conn.recv()
+            except EOFError:  # the worker died without a word (a crash, or killed from outside)
+                proc.join(timeout=5)
+                self.close()
+                raise RuntimeError(f'a CPU evaluation worker exited while building its OGBench environments '
+                                   f'(exit code {proc.exitcode}); its stderr is above') from None
             if status == 'error':
                 self.close()
                 raise RuntimeError(f'CPU evaluation worker failed to build its OGBench environments: {payload}')

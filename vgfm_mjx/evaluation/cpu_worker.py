@@ -19,8 +19,11 @@ def make_ogbench_env(env_id: str):
 
 def worker_main(conn, env_ids: list[str]) -> None:
     """Serve reset/step commands for `env_ids` over a pipe until 'close'."""
+    import faulthandler
+
     import numpy as np
 
+    faulthandler.enable()  # a crash in MuJoCo or a GL library prints its traceback to stderr
     os.environ.setdefault('MUJOCO_GL', 'egl')
     try:
         envs = [make_ogbench_env(e) for e in env_ids]
