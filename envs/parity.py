@@ -33,6 +33,7 @@ from mujoco import mjx
 
 from envs import registry
 
+CPU_ENVS = 100  # --closed-loop: OGBench envs alive at once (about 230 MB each for manipulation: 23 GB)
 
 def observation_blocks(env) -> dict[str, slice]:
     """Named slices of an observation: the env's own, else OGBench's manipulation layout."""
@@ -218,9 +219,11 @@ def rollout_statistics(env, episodes: int, steps: int, seed: int, batch: int = 0
 
 
 def closed_loop_success(env_id: str, episodes: int, seed: int, workers: int | None = None,
-                        noises: tuple[float, ...] | None = None) -> list[dict]:
+                        noises: tuple[float, ...] | None = None, cpu_envs: int = CPU_ENVS) -> list[dict]:
     """Part 4 with OGBench's plan oracle, every task of env_id's dataset, both backends, one result per noise
-    level (the backends are built once and reused)."""
+    level. The MJX backend is built once; OGBench's side runs in chunks of at most `cpu_envs` environments
+    (one task's episodes at a time): an OGBench manipulation env holds about 230 MB, so the 1,000 episodes of
+    five tasks at once would need 230 GB."""
     from envs.oracles import NOISE, CubeOraclePolicy, SceneOraclePolicy
     from vgfm_mjx.evaluation import episode_seeds
     from vgfm_mjx.evaluation.cpu import CPUBackend
@@ -232,7 +235,6 @@ def closed_loop_success(env_id: str, episodes: int, seed: int, workers: int | No
     env_ids = [base.replace('-singletask-', f'-singletask-task{t}-') for t in range(1, registry.NUM_TASKS + 1)]
     seeds = episode_seeds(list(range(len(env_ids))), episodes, eval_round=seed)
     mjx_backend = MJXBackend(env_ids, episodes, progress=False)
-    cpu_backend = CPUBackend(env_ids, episodes, workers=workers)
     env = mjx_backend.env
     tasks = mjx_backend.task_index
     goals = env.task_goal_xyzs[tasks]
@@ -242,20 +244,35 @@ def closed_loop_success(env_id: str, episodes: int, seed: int, workers: int | No
                  'window': env.task_goal_window[tasks]}
     else:
         oracle, name = CubeOraclePolicy, 'CubePlanOracle'
+    chunks = [(m, e0, min(e0 + cpu_envs, episodes)) for m in range(len(env_ids)) for e0 in range(0, episodes, cpu_envs)]
+
+    def run_cpu(noise):
+        out = {'success': np.zeros((len(env_ids), episodes), np.float32), 'length': np.zeros((len(env_ids), episodes), np.int32)}
+        for c, (m, e0, e1) in enumerate(chunks):
+            backend = CPUBackend([env_ids[m]], e1 - e0, workers=workers)
+            try:
+                policy = oracle(env.reference, jax.tree.map(lambda g, m=m: g[m:m + 1], goals), e1 - e0, noise=noise,
+                                seed=seed + 1000 * (c + 1))
+                res = backend.run(policy, seeds[m:m + 1, e0:e1], jax.random.PRNGKey(seed))
+            finally:
+                backend.close()
+            for k in out:
+                out[k][m, e0:e1] = res[k][0]
+        return out
+
     out = []
-    try:
-        for noise in (NOISE,) if noises is None else noises:
-            results, times = {}, {}
-            for offset, backend in enumerate((cpu_backend, mjx_backend)):
-                t0 = time.perf_counter()
-                policy = oracle(env.reference, goals, episodes, noise=noise, seed=seed + offset)
-                results[backend.name] = backend.run(policy, seeds, jax.random.PRNGKey(seed))
-                times[backend.name] = round(time.perf_counter() - t0, 1)
-            out.append({'policy': f'OGBench {name} from observations, noise {noise}',
-                        'episodes_per_task': episodes, 'tasks': _success_rows(env_ids, results, episodes),
-                        'seconds': times})
-    finally:
-        cpu_backend.close()
+    for noise in (NOISE,) if noises is None else noises:
+        results, times = {}, {}
+        t0 = time.perf_counter()
+        results['cpu'] = run_cpu(noise)
+        times['cpu'] = round(time.perf_counter() - t0, 1)
+        t0 = time.perf_counter()
+        policy = oracle(env.reference, goals, episodes, noise=noise, seed=seed + 1)
+        results['mjx'] = mjx_backend.run(policy, seeds, jax.random.PRNGKey(seed))
+        times['mjx'] = round(time.perf_counter() - t0, 1)
+        out.append({'policy': f'OGBench {name} from observations, noise {noise}',
+                    'episodes_per_task': episodes, 'tasks': _success_rows(env_ids, results, episodes),
+                    'seconds': times, 'cpu_envs_at_once': cpu_envs})
     return out
 
 
@@ -295,6 +312,8 @@ def main(argv=None) -> int:
     p.add_argument('--oracle-noise', type=float, nargs='+', default=[0.1],
                    help="plan-oracle noise levels for --closed-loop (OGBench's data collection: 0.1)")
     p.add_argument('--workers', type=int, help='CPU reference workers for --closed-loop')
+    p.add_argument('--cpu-envs', type=int, default=CPU_ENVS,
+                   help='--closed-loop: OGBench envs alive at once on the CPU side (about 230 MB each)')
     p.add_argument('--seed', type=int, default=0)
     p.add_argument('--json', help='write the result here too')
     args = p.parse_args(argv)
@@ -337,7 +356,7 @@ def _run(args) -> int:
                                                      for side, ep in r['fallen_episodes'].items()), flush=True)
     if args.closed_loop:
         out['closed_loop'] = closed_loop_success(args.env_id, args.closed_loop, args.seed, args.workers,
-                                                 tuple(args.oracle_noise))
+                                                 tuple(args.oracle_noise), cpu_envs=args.cpu_envs)
         for res in out['closed_loop']:
             print(f"closed loop ({res['policy']}, {args.closed_loop} episodes per task, seconds {res['seconds']}):")
             print(f"{'task':<40} {'cpu':>6} {'mjx':>6} {'z':>6} {'len cpu':>8} {'len mjx':>8} {'len z':>6}")

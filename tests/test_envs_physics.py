@@ -217,3 +217,49 @@ def test_kinematics_has_barriers_between_tree_levels_and_mjx_values():
             mujoco.mj_kinematics(model, d)
             np.testing.assert_allclose(np.asarray(out.xpos[i]), d.xpos, atol=1e-12)
             np.testing.assert_allclose(np.asarray(out.site_xpos[i]), d.site_xpos, atol=1e-12)
+
+
+def test_line_search_runs_only_for_worlds_still_solving():
+    """The flag `_linesearch_of_active_worlds` gives MJX's line search is MJX's own stopping test of the Newton
+    solve (iteration cap, improvement, gradient), and the loop does no iteration for a world that is done.
+    (Skipping converged worlds cannot change results: batched, MJX discards their body's output.)"""
+    from mujoco.mjx._src import solver
+
+    xml = '''<mujoco><option cone="elliptic" solver="Newton"/>
+      <worldbody><geom type="plane" size="2 2 0.1"/>
+        <body pos="0 0 0.04"><freejoint/><geom type="box" size="0.05 0.05 0.05"/></body></worldbody></mujoco>'''
+    model = mujoco.MjModel.from_xml_string(xml)
+    with jax.enable_x64(True):
+        mx = mjx.put_model(model, impl='jax')
+        d = mjx.forward(mx, mjx.make_data(mx).replace(qvel=jnp.array([0.3, 0.0, -0.5, 0.0, 0.2, 0.0])))
+        ctx = solver.Context.create(mx, d.replace(qacc=d.qacc_smooth))  # where MJX's solve starts (no warm start)
+        flags = []
+        real = physics._mjx_linesearch
+
+        def spy(m, d, ctx):
+            flags.append(bool(physics._active_worlds[-1]))
+            return real(m, d, ctx)
+
+        try:
+            physics._mjx_linesearch = spy
+            physics._linesearch_of_active_worlds(mx, d, ctx)  # a box pressed into the floor: still solving
+            physics._linesearch_of_active_worlds(mx, d, ctx.replace(solver_niter=jnp.int32(model.opt.iterations)))
+            physics._linesearch_of_active_worlds(mx, d, ctx.replace(prev_cost=ctx.cost))  # no improvement
+            physics._linesearch_of_active_worlds(mx, d, ctx.replace(grad=jnp.zeros_like(ctx.grad)))
+        finally:
+            physics._mjx_linesearch = real
+        assert flags == [True, False, False, False]
+        assert physics._active_worlds == []
+
+        def count(v):
+            return {'x': v['x'] * 0.5, 'n': v['n'] + 1}
+
+        init = {'x': jnp.array(1.0), 'n': jnp.int32(0)}
+        for active, n in ((jnp.bool_(True), 10), (jnp.bool_(False), 0)):
+            physics._active_worlds.append(active)
+            try:
+                out = physics._line_search_loop(lambda v: v['x'] > 1e-3, count, init, 12)
+            finally:
+                physics._active_worlds.pop()
+            assert int(out['n']) == n
+    assert solver._linesearch is physics._linesearch_of_active_worlds
