@@ -15,6 +15,7 @@
 #   ab_ant, ab_cube  bench/physics_ab.py --patch line-search at 1600 worlds: MJX's line search against ours, one
 #                 process, and the kernel breakdown of one more control step (trace_ab_*.txt)
 #   als_cube      bench/physics_ab.py --patch active-line-search at 1600 worlds (docs/parity.md finding 25)
+#   (ab parts run each variant in its own process, ours first; AB_WARMUP=N steps first times later states)
 #   kin_cube, kin_scene  bench/physics_ab.py --patch kinematics at 1600 worlds: MJX's fused forward kinematics
 #                 against ours with barriers between tree levels (docs/parity.md finding 24), and the trace
 #   PARTS="bench_cube cube_single" T_bench_cube=240 bash bench/gpu_manip_check.sh
@@ -44,11 +45,17 @@ parity() {  # name, env id, limit, extra args
   echo "== $1 (rc $?)"; grep -E "^(reset|one step)" $OUT/parity_$1.log | cut -c1-400
   grep -A7 -E "^(closed loop|rollouts)" $OUT/parity_$1.log
 }
-ab() {  # name, env id, limit, patch
-  local lim=$(cap $3); [ $lim -lt 30 ] && { echo "== $1 skipped ($lim s left of BUDGET_S)"; return; }
-  timeout $lim python3 bench/physics_ab.py $2 --patch $4 --worlds 1600 --steps ${AB_STEPS:-3} --trace /tmp/trace_$1 \
-    2>&1 | quiet > $OUT/physics_ab_$1.log
-  echo "== $1 (rc $?)"; tail -4 $OUT/physics_ab_$1.log
+ab() {  # name, env id, limit, patch: each variant in its own process (ours first), half the limit each
+  local lim=$(cap $3); [ $lim -lt 60 ] && { echo "== $1 skipped ($lim s left of BUDGET_S)"; return; }
+  for v in ours mjx; do
+    local tr=; [ $v = ours ] && tr="--trace /tmp/trace_$1"
+    timeout $((lim / 2)) python3 bench/physics_ab.py $2 --patch $4 --only $v --worlds 1600 --steps ${AB_STEPS:-3} \
+      --warmup ${AB_WARMUP:-0} --obs-out /tmp/obs_$1_$v.npy $tr 2>&1 | quiet >> $OUT/physics_ab_$1.log
+    echo "== $1 $v (rc $?)"
+  done
+  tail -5 $OUT/physics_ab_$1.log
+  [ -f /tmp/obs_$1_ours.npy ] && [ -f /tmp/obs_$1_mjx.npy ] \
+    && python3 bench/physics_ab.py --compare /tmp/obs_$1_ours.npy /tmp/obs_$1_mjx.npy | tee -a $OUT/physics_ab_$1.log
   [ -d /tmp/trace_$1 ] && python3 bench/trace_summary.py /tmp/trace_$1 --top 40 > $OUT/trace_$1.txt 2>&1 \
     && head -12 $OUT/trace_$1.txt | cut -c1-150
 }

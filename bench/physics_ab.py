@@ -40,26 +40,50 @@ PATCHES = {  # name: (module, attribute, [(label, MJX's own), (label, envs.physi
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument('env_id')
+    p.add_argument('env_id', nargs='?')
     p.add_argument('--patch', choices=sorted(PATCHES), default='line-search')
     p.add_argument('--worlds', type=int, default=16)
     p.add_argument('--steps', type=int, default=3, help='timed control steps after the first (compiling) one')
-    p.add_argument('--trace', metavar='DIR', help="profile one control step of envs.physics' variant into DIR")
+    p.add_argument('--warmup', type=int, default=0, metavar='N',
+                   help='control steps of random actions (held 10 steps each) before the timed ones, to time '
+                        'contact-rich states later in an episode (the cube step slows down as the arm presses on things)')
+    p.add_argument('--only', choices=['mjx', 'ours'],
+                   help="run one variant only (MJX's own or envs.physics'), e.g. one per process; --obs-out keeps "
+                        'its final observations so that two runs can be compared (--compare)')
+    p.add_argument('--obs-out', metavar='NPY')
+    p.add_argument('--compare', nargs=2, metavar='NPY', help='print the max difference of two --obs-out files and exit')
+    p.add_argument('--trace', metavar='DIR', help='profile one more control step of the variant run last (envs.physics\' unless --only mjx) into DIR')
     args = p.parse_args(argv)
+    if args.compare:
+        a, b = (np.load(f) for f in args.compare)
+        print(f'max obs difference {np.abs(a - b).max():.1e} ({args.compare[0]} vs {args.compare[1]})')
+        return 0
+    if args.env_id is None:
+        p.error('env_id is required (except with --compare)')
     jax.config.update('jax_enable_x64', True)
     env = registry.make(args.env_id)
     state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(3), args.worlds))
     actions = jax.random.uniform(jax.random.PRNGKey(1), (args.steps + 1, args.worlds, env.action_size),
                                  minval=-1.0, maxval=1.0)
+    held = jax.random.uniform(jax.random.PRNGKey(2), (args.warmup // 10 + 1, args.worlds, env.action_size),
+                              minval=-1.0, maxval=1.0)
     print(f'{args.env_id}, {args.worlds} worlds, {jax.devices()[0].device_kind}', flush=True)
     obs, rows = {}, []
     module, attr, variants = PATCHES[args.patch]
+    if args.only:
+        variants = [variants[0] if args.only == 'mjx' else variants[1]]
     for name, fn in variants:
         setattr(module, attr, fn)
         step = jax.jit(jax.vmap(env.step))  # a fresh jit: the variant is picked at trace time
         t0 = time.perf_counter()
         s = jax.block_until_ready(step(state, actions[0]))
         first = time.perf_counter() - t0
+        if args.warmup:
+            t0 = time.perf_counter()
+            for i in range(args.warmup):
+                s = step(s, held[i // 10])
+            jax.block_until_ready(s)
+            print(f'{name:<11} {args.warmup} warm-up steps in {time.perf_counter() - t0:.1f} s', flush=True)
         t0 = time.perf_counter()
         for a in actions[1:]:
             s = step(s, a)
@@ -68,10 +92,14 @@ def main(argv=None) -> int:
         obs[name] = np.asarray(s.obs)
         rows.append((name, first, per_step))
         print(f'{name:<11} compile+first step {first:7.1f} s   per control step {per_step:8.4f} s', flush=True)
-    setattr(module, attr, variants[-1][1])
+    setattr(module, attr, PATCHES[args.patch][2][1][1])
+    if args.obs_out:
+        np.save(args.obs_out, obs[variants[-1][0]])
     if args.trace:
         with jax.profiler.trace(args.trace):
             jax.block_until_ready(step(s, actions[0]))
+    if len(variants) == 1:
+        return 0
     (base, _), (ours, _) = variants
     print(f'{args.patch}: speed-up {rows[0][2] / rows[1][2]:.2f}x, '
           f'max obs difference {np.abs(obs[base] - obs[ours]).max():.1e}')
