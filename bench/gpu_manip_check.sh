@@ -3,6 +3,7 @@
 # its own time limit, so that what finished comes back:
 #   bench_cube    bench/eval_throughput.py, cube-single task 2: 8 seeds x 50 episodes x T in {1,2,5,10}
 #                 (mjx, sequential, cpu)
+#   bench_scene   the same for scene task 2 (750 steps)
 #   bench_ant     the same for antmaze-large task 1 (1000 steps)
 #   bench_humanoid  the same for humanoidmaze-medium task 1 (2000 steps)
 #   cube_single   envs.parity: resets, one-step and open-loop agreement, closed-loop oracle success (200/task)
@@ -70,6 +71,7 @@ for part in ${PARTS:-bench_cube cube_single bench_ant antmaze cube_double scene}
     kin_cube) ab kin_cube cube-single-play-singletask-task2-v0 ${!lim:-150} kinematics ;;
     kin_scene) ab kin_scene scene-play-singletask-task2-v0 ${!lim:-200} kinematics ;;
     bench_cube) bench cube cube-single-play-singletask-task2-v0 ${!lim:-200} ;;
+    bench_scene) bench scene scene-play-singletask-task2-v0 ${!lim:-400} ;;
     bench_ant) bench ant antmaze-large-navigate-singletask-task1-v0 ${!lim:-150} ;;
     bench_humanoid) bench humanoid humanoidmaze-medium-navigate-singletask-task1-v0 ${!lim:-200} ;;
     cube_single) parity cube_single cube-single-play-singletask-task2-v0 ${!lim:-150} "$CL" ;;
