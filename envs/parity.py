@@ -35,6 +35,7 @@ from envs import registry
 
 CPU_ENVS = 100  # --closed-loop: OGBench envs alive at once (about 230 MB each for manipulation: 23 GB)
 
+
 def observation_blocks(env) -> dict[str, slice]:
     """Named slices of an observation: the env's own, else OGBench's manipulation layout."""
     if hasattr(env, 'observation_blocks'):

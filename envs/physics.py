@@ -28,7 +28,8 @@ the floor got different contact forces (0.2 m/s in one 0.02 s step, docs/parity.
 
 It also keeps XLA from fusing forward kinematics across levels of the body tree (`_body_tree_with_barriers`):
 for the UR5e + Robotiq chain (16 levels) XLA's loop fusion recomputed every parent pose in every child,
-and kinematics took 90% of a physics substep (docs/parity.md, finding 24).
+and kinematics took 90% of a physics substep (docs/parity.md, finding 24). And batched, the line search runs
+only for worlds whose Newton solve is still going (`_linesearch_of_active_worlds`, finding 25).
 """
 
 from __future__ import annotations
@@ -244,7 +245,7 @@ _mjx_while_loop_scan = _mjx_solver._while_loop_scan  # MJX's own, for the equali
 _mjx_solver._while_loop_scan = _line_search_loop
 
 
-_mjx_body_tree = _mjx_scan.body_tree  # MJX's own, for bench/kinematics_barrier_ab.py
+_mjx_body_tree = _mjx_scan.body_tree  # MJX's own, for the test and bench/physics_ab.py
 
 
 def _body_tree_with_barriers(m, f, in_types, out_types, *args, reverse=False):
