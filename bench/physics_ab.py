@@ -1,4 +1,5 @@
-"""A/B of one of envs.physics' replacements of MJX pieces against MJX's own, in one process.
+"""A/B of one of envs.physics' replacements of MJX pieces against MJX's own, in one process or, with --only,
+one variant per process (compare their --obs-out files with --compare).
 
   python bench/physics_ab.py cube-single-play-singletask-task2-v0 --patch kinematics --worlds 16 --steps 3
 
@@ -9,7 +10,7 @@ Newton solve is still going;
 between tree levels (docs/parity.md, findings 21, 25 and 24).
 Both variants step the same vmapped batch of resets with the same random actions (float64); the script
 prints the compile time, the time per control step and the largest observation difference (0 or rounding
-expected). --trace DIR also records a profiler trace of one more control step with envs.physics' version
+expected). --trace DIR also records a profiler trace of one more control step of the variant run last
 (summarise it with bench/trace_summary.py DIR).
 """
 
@@ -69,9 +70,8 @@ def main(argv=None) -> int:
                               minval=-1.0, maxval=1.0)
     print(f'{args.env_id}, {args.worlds} worlds, {jax.devices()[0].device_kind}', flush=True)
     obs, rows = {}, []
-    module, attr, variants = PATCHES[args.patch]
-    if args.only:
-        variants = [variants[0] if args.only == 'mjx' else variants[1]]
+    module, attr, (theirs, ours) = PATCHES[args.patch]
+    variants = {None: [theirs, ours], 'mjx': [theirs], 'ours': [ours]}[args.only]
     for name, fn in variants:
         setattr(module, attr, fn)
         step = jax.jit(jax.vmap(env.step))  # a fresh jit: the variant is picked at trace time
@@ -92,7 +92,7 @@ def main(argv=None) -> int:
         obs[name] = np.asarray(s.obs)
         rows.append((name, first, per_step))
         print(f'{name:<11} compile+first step {first:7.1f} s   per control step {per_step:8.4f} s', flush=True)
-    setattr(module, attr, PATCHES[args.patch][2][1][1])
+    setattr(module, attr, ours[1])  # envs.physics' version stays installed, as on import
     if args.obs_out:
         np.save(args.obs_out, obs[variants[-1][0]])
     if args.trace:
@@ -100,9 +100,8 @@ def main(argv=None) -> int:
             jax.block_until_ready(step(s, actions[0]))
     if len(variants) == 1:
         return 0
-    (base, _), (ours, _) = variants
     print(f'{args.patch}: speed-up {rows[0][2] / rows[1][2]:.2f}x, '
-          f'max obs difference {np.abs(obs[base] - obs[ours]).max():.1e}')
+          f'max obs difference {np.abs(obs[theirs[0]] - obs[ours[0]]).max():.1e}')
     return 0
 
 

@@ -248,7 +248,8 @@ def closed_loop_success(env_id: str, episodes: int, seed: int, workers: int | No
     chunks = [(m, e0, min(e0 + cpu_envs, episodes)) for m in range(len(env_ids)) for e0 in range(0, episodes, cpu_envs)]
 
     def run_cpu(noise):
-        out = {'success': np.zeros((len(env_ids), episodes), np.float32), 'length': np.zeros((len(env_ids), episodes), np.int32)}
+        merged = {'success': np.zeros((len(env_ids), episodes), np.float32),
+                  'length': np.zeros((len(env_ids), episodes), np.int32)}
         for c, (m, e0, e1) in enumerate(chunks):
             backend = CPUBackend([env_ids[m]], e1 - e0, workers=workers)
             try:
@@ -257,9 +258,9 @@ def closed_loop_success(env_id: str, episodes: int, seed: int, workers: int | No
                 res = backend.run(policy, seeds[m:m + 1, e0:e1], jax.random.PRNGKey(seed))
             finally:
                 backend.close()
-            for k in out:
-                out[k][m, e0:e1] = res[k][0]
-        return out
+            for k in merged:
+                merged[k][m, e0:e1] = res[k][0]
+        return merged
 
     out = []
     for noise in (NOISE,) if noises is None else noises:
