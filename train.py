@@ -35,6 +35,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument('--eval-backend', choices=['auto', 'cpu', 'mjx'],
                    help="evaluation environments (default auto: the MJX port on a GPU once its parity is measured, else OGBench's CPU envs)")
     p.add_argument('--eval-workers', type=int, help='processes for the cpu backend (default: all cores)')
+    p.add_argument('--eval-max-envs', type=int,
+                   help='cpu backend: OGBench envs alive at once, reused for further episodes (default: what half the free memory holds)')
     p.add_argument('--flow-steps', type=int, help="T, Euler steps at evaluation (default: the group's preset)")
     p.add_argument('--target-flow-steps', type=int, help='T for the TD-target actions (default: = --flow-steps)')
     p.add_argument('--log-interval', type=int, help='gradient steps per compiled chunk / log row (default 1000)')
@@ -76,7 +78,7 @@ def make_config(args, base=None):
     agent = base.agent.replace(**{k: v for k, v in agent_overrides.items() if v is not None})
     overrides = {
         'env_id': env_id, 'steps': args.steps, 'eval_interval': args.eval_interval, 'eval_episodes': args.eval_episodes,
-        'eval_backend': args.eval_backend, 'eval_workers': args.eval_workers, 'log_interval': args.log_interval,
+        'eval_backend': args.eval_backend, 'eval_workers': args.eval_workers, 'eval_max_envs': args.eval_max_envs, 'log_interval': args.log_interval,
         'dataset_dir': args.dataset_dir, 'alphas': tuple(args.alpha) if args.alpha else None,
         'tasks': tuple(args.tasks) if args.tasks else ((task_id.task,) if args.env else None),
     }
@@ -100,6 +102,8 @@ def _validate(cfg) -> None:
         raise ValueError('--flow-steps must be at least 1')
     if cfg.eval_episodes < 0:
         raise ValueError('--eval-episodes must be >= 0')
+    if cfg.eval_max_envs is not None and cfg.eval_max_envs < 1:
+        raise ValueError('--eval-max-envs must be >= 1')
 
 
 def main(argv=None) -> int:

@@ -42,6 +42,8 @@ class CubeOraclePolicy:
     (obs (M, E, D), key) -> actions (M, E, 5). Every call is one control step of all episodes, starting at
     the reset (one instance per rollout)."""
 
+    per_episode_state = True  # a backend must give every episode its own row from the reset on (no slot reuse)
+
     def __init__(self, ref_env, goals: np.ndarray, episodes: int, noise: float = NOISE,
                  noise_smoothing: float = NOISE_SMOOTHING, seed: int = 0):
         """ref_env: an OGBench cube env (its action normalisation, arm bounds and control step);

@@ -251,7 +251,7 @@ def closed_loop_success(env_id: str, episodes: int, seed: int, workers: int | No
         merged = {'success': np.zeros((len(env_ids), episodes), np.float32),
                   'length': np.zeros((len(env_ids), episodes), np.int32)}
         for c, (m, e0, e1) in enumerate(chunks):
-            backend = CPUBackend([env_ids[m]], e1 - e0, workers=workers)
+            backend = CPUBackend([env_ids[m]], e1 - e0, workers=workers, max_envs=e1 - e0)
             try:
                 policy = oracle(env.reference, jax.tree.map(lambda g, m=m: g[m:m + 1], goals), e1 - e0, noise=noise,
                                 seed=seed + 1000 * (c + 1))

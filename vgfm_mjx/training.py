@@ -41,6 +41,7 @@ class RunConfig:
     log_interval: int = 1_000  # gradient steps per compiled chunk (one host sync each)
     eval_backend: str = 'auto'  # 'auto' | 'cpu' | 'mjx' (vgfm_mjx.evaluation.resolve_backend)
     eval_workers: int | None = None
+    eval_max_envs: int | None = None  # cpu backend: OGBench envs alive at once (default: half the free memory)
     dataset_dir: str | None = None
     agent: VGFMConfig = VGFMConfig()
 
@@ -69,7 +70,7 @@ class RunConfig:
 
 
 # Fields that may differ between a run and its resumption (they do not change the trained parameters).
-RESUMABLE_FIELDS = ('steps', 'eval_workers', 'dataset_dir', 'eval_backend')
+RESUMABLE_FIELDS = ('steps', 'eval_workers', 'eval_max_envs', 'dataset_dir', 'eval_backend')
 
 
 def config_differences(saved: RunConfig, current: RunConfig) -> dict:

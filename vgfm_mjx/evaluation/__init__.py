@@ -29,12 +29,14 @@ def resolve_backend(name: str, env_id: str) -> str:
     return 'mjx' if registry.default_ready(env_id) and jax.default_backend() == 'gpu' else 'cpu'
 
 
-def make_backend(name: str, env_ids: list[str], episodes: int, workers: int | None = None):
+def make_backend(name: str, env_ids: list[str], episodes: int, workers: int | None = None,
+                 max_envs: int | None = None):
+    """workers and max_envs (OGBench envs alive at once) are the cpu backend's; mjx ignores them."""
     name = resolve_backend(name, env_ids[0])
     if name == 'cpu':
         from vgfm_mjx.evaluation.cpu import CPUBackend
 
-        return CPUBackend(env_ids, episodes, workers=workers)
+        return CPUBackend(env_ids, episodes, workers=workers, max_envs=max_envs)
     from vgfm_mjx.evaluation.mjx import MJXBackend  # raises envs.registry.UnknownEnvError for ids without a port
 
     return MJXBackend(env_ids, episodes)

@@ -33,8 +33,8 @@ def worker_main(conn, env_ids: list[str]) -> None:
         return
     while True:
         cmd, payload = conn.recv()
-        if cmd == 'reset':
-            obs = [env.reset(seed=int(seed))[0] for env, seed in zip(envs, payload)]
+        if cmd == 'reset':  # payload: (env index, seed) pairs
+            obs = [envs[i].reset(seed=seed)[0] for i, seed in payload]
             conn.send(np.stack(obs).astype(np.float32))
         elif cmd == 'step':
             actions, active = payload
