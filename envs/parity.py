@@ -220,11 +220,12 @@ def rollout_statistics(env, episodes: int, steps: int, seed: int, batch: int = 0
 
 
 def closed_loop_success(env_id: str, episodes: int, seed: int, workers: int | None = None,
-                        noises: tuple[float, ...] | None = None, cpu_envs: int = CPU_ENVS) -> list[dict]:
+                        noises: tuple[float, ...] | None = None, cpu_envs: int = CPU_ENVS,
+                        world_batch: int = 0) -> list[dict]:
     """Part 4 with OGBench's plan oracle, every task of env_id's dataset, both backends, one result per noise
     level. The MJX backend is built once; OGBench's side runs in chunks of at most `cpu_envs` environments
     (one task's episodes at a time): an OGBench manipulation env holds about 230 MB, so the 1,000 episodes of
-    five tasks at once would need 230 GB."""
+    five tasks at once would need 230 GB. `world_batch` > 0 steps the MJX worlds in groups of that size."""
     from envs.oracles import NOISE, CubeOraclePolicy, SceneOraclePolicy
     from vgfm_mjx.evaluation import episode_seeds
     from vgfm_mjx.evaluation.cpu import CPUBackend
@@ -235,7 +236,7 @@ def closed_loop_success(env_id: str, episodes: int, seed: int, workers: int | No
     base = env_id.replace(f'-task{registry.task_number(env_id)}', '') if registry.task_number(env_id) else env_id
     env_ids = [base.replace('-singletask-', f'-singletask-task{t}-') for t in range(1, registry.NUM_TASKS + 1)]
     seeds = episode_seeds(list(range(len(env_ids))), episodes, eval_round=seed)
-    mjx_backend = MJXBackend(env_ids, episodes, progress=False)
+    mjx_backend = MJXBackend(env_ids, episodes, progress=False, world_batch=world_batch)
     env = mjx_backend.env
     tasks = mjx_backend.task_index
     goals = env.task_goal_xyzs[tasks]
@@ -307,7 +308,7 @@ def main(argv=None) -> int:
     p.add_argument('--closed-loop', type=int, default=0, metavar='N',
                    help='episodes per task of closed-loop success parity with the plan oracle (0: skip)')
     p.add_argument('--rollout-batch', type=int, metavar='B',
-                   help='MJX worlds per program in --rollouts; 0: all at once (default on a GPU); 16 (default on a '
+                   help='MJX worlds per program in --rollouts and --closed-loop; 0: all at once (default on a GPU); 16 (default on a '
                         'CPU) avoids the CPU runtime stall of docs/parity.md finding 18 and is faster there')
     p.add_argument('--rollouts', type=int, nargs=2, default=[0, 0], metavar=('EPISODES', 'STEPS'),
                    help='locomotion: distribution parity after STEPS steps of smoothed random torques (0: skip)')
@@ -343,11 +344,11 @@ def _run(args) -> int:
         print('one step:', out['step']['one_step_max_abs_err'], out['step']['one_step_mismatches'], flush=True)
         print('open loop:', [(c['step'], f"{c['median_max_err']:.2g}", f"{c['max_err']:.2g}")
                              for c in out['step']['open_loop']])
+    rollout_batch = (16 if jax.default_backend() == 'cpu' else 0) if args.rollout_batch is None else args.rollout_batch
     if args.rollouts[0]:
         t0 = time.perf_counter()
         out['rollouts'] = rollout_statistics(env, args.rollouts[0], args.rollouts[1], args.seed + 20_000,
-                                             (16 if jax.default_backend() == 'cpu' else 0)
-                                             if args.rollout_batch is None else args.rollout_batch)
+                                             rollout_batch)
         out['rollouts_s'] = round(time.perf_counter() - t0, 1)
         r = out['rollouts']
         print(f"rollouts ({r['policy']}, {r['episodes']} episodes x {r['steps']} steps):")
@@ -358,7 +359,8 @@ def _run(args) -> int:
                                                      for side, ep in r['fallen_episodes'].items()), flush=True)
     if args.closed_loop:
         out['closed_loop'] = closed_loop_success(args.env_id, args.closed_loop, args.seed, args.workers,
-                                                 tuple(args.oracle_noise), cpu_envs=args.cpu_envs)
+                                                 tuple(args.oracle_noise), cpu_envs=args.cpu_envs,
+                                                 world_batch=rollout_batch)
         for res in out['closed_loop']:
             print(f"closed loop ({res['policy']}, {args.closed_loop} episodes per task, seconds {res['seconds']}):")
             print(f"{'task':<40} {'cpu':>6} {'mjx':>6} {'z':>6} {'len cpu':>8} {'len mjx':>8} {'len z':>6}")

@@ -132,3 +132,33 @@ def test_plan_oracle_solves_cube_single_in_mjx_and_in_ogbench():
         assert res['success'].tolist() == [[1.0]], backend.name
         lengths[backend.name] = int(res['length'][0, 0])
     assert 30 < lengths['cpu'] < 120 and abs(lengths['mjx'] - lengths['cpu']) <= 10, lengths
+
+
+@pytest.mark.slow  # two cube programs to compile: about 3 minutes on 2 CPU cores
+def test_host_policy_rollout_in_world_groups_equals_one_program(cube_env):
+    """MJXBackend.run with worlds stepped in groups (the last one padded) gives what one program of all
+    worlds gives: the same observations reach the policy, the same results (2 members x 2 episodes)."""
+    import jax
+
+    from vgfm_mjx.evaluation import episode_seeds
+    from vgfm_mjx.evaluation.mjx import MJXBackend
+
+    w = np.random.default_rng(0).normal(size=(cube_env.observation_size, 5)) * 0.3
+    ids = ['cube-single-play-singletask-task2-v0', 'cube-single-play-singletask-task4-v0']
+    seeds = episode_seeds([0, 1], 2, eval_round=0)
+    seen, results = {}, {}
+    for batch in (0, 3):
+        backend = MJXBackend(ids, 2, max_steps=2, progress=False, world_batch=batch)
+        seen[batch] = []
+
+        def policy(obs, key, seen=seen[batch]):  # deterministic in obs: the groups must not change it
+            seen.append(obs)
+            return np.tanh(obs @ w)
+
+        results[batch] = backend.run(policy, seeds, jax.random.PRNGKey(0))
+    assert len(seen[0]) == len(seen[3]) == 2 and seen[0][0].shape == (2, 2, cube_env.observation_size)
+    np.testing.assert_allclose(np.stack(seen[3]), np.stack(seen[0]), rtol=0, atol=1e-9)
+    assert not np.allclose(seen[0][0][0, 0], seen[0][0][1, 1])  # distinct episodes, not one state repeated
+    for k in ('success', 'length'):
+        np.testing.assert_array_equal(results[3][k], results[0][k])
+    assert (results[0]['length'] == 2).all()

@@ -28,10 +28,10 @@ class MJXBackend:
     name = 'mjx'
 
     def __init__(self, env_ids: list[str], episodes: int, impl: str = 'jax', max_steps: int | None = None,
-                 precision: str = 'float64', chunk_steps: int = 25, progress: bool = True):
+                 precision: str = 'float64', chunk_steps: int = 25, progress: bool = True, world_batch: int = 0):
         """env_ids: one OGBench singletask id per member (one dataset); `max_steps` shortens the time limit
         (tests only; results then differ from OGBench's protocol). `chunk_steps` control steps run per device
-        call (see `_programs`)."""
+        call (see `_programs`). `world_batch` > 0 steps `run`'s worlds in groups of that size."""
         from envs import registry
 
         if precision not in ('float32', 'float64'):
@@ -51,6 +51,7 @@ class MJXBackend:
         self.max_episode_steps = int(max_steps or self.env.max_episode_steps)
         self.chunk_steps = max(1, min(int(chunk_steps), self.max_episode_steps))
         self.progress = progress
+        self.world_batch = int(world_batch)
         self._compiled = {}
         self.last_compile_s = 0.0  # compile time of the last run_many (0 when it reused a program)
 
@@ -60,9 +61,10 @@ class MJXBackend:
 
     def _start(self, num_t: int):
         """Reset every (member, episode) and repeat the states for `num_t` policies (same starts per T)."""
-        env, shape = self.env, (num_t, self.num_members, self.episodes)
+        env = self.env
 
         def start(reset_keys, tasks):  # keys (M, E, 2), tasks (M,)
+            shape = (num_t,) + reset_keys.shape[:2]
             first = jax.vmap(lambda k, t: jax.vmap(lambda kk: env.reset_task(kk, t))(k))(reset_keys, tasks)
             states = jax.tree.map(lambda x: jnp.broadcast_to(x, (num_t,) + x.shape), first)
             return states, jnp.ones(shape, bool), jnp.zeros(shape, bool), jnp.zeros(shape, jnp.int32)
@@ -108,22 +110,43 @@ class MJXBackend:
     def run(self, policy, episode_seeds: np.ndarray, key) -> dict:
         """Roll out every episode once with a host-side policy (obs (M, E, D) numpy, key) -> actions (M, E, A),
         as CPUBackend.run does: one jitted batched step per control step (for scripted policies such as
-        OGBench's oracles; trained policies go through `run_many`, which keeps them on the device)."""
+        OGBench's oracles; trained policies go through `run_many`, which keeps them on the device).
+
+        With `world_batch` B > 0 the M x E worlds step in groups of B, one program per group and control step,
+        and groups whose episodes have all ended are skipped. The policy still sees every episode each step.
+        On a CPU this avoids the XLA runtime stall of large programs (docs/parity.md, finding 18)."""
+        M, E = self.num_members, self.episodes
+        n = M * E
+        B = min(self.world_batch or n, n)
+        groups = -(-n // B)
         with self._precision():
-            seeds = np.asarray(episode_seeds, np.int64).astype(np.uint32)
-            reset_keys = jax.vmap(jax.vmap(jax.random.PRNGKey))(jnp.asarray(seeds))
+            seeds = np.asarray(episode_seeds, np.int64).astype(np.uint32).reshape(n)
+            seeds = np.concatenate([seeds, np.repeat(seeds[-1:], groups * B - n)])  # pad the last group
+            tasks = np.concatenate([np.repeat(self.task_index, E), np.repeat(self.task_index[-1:], groups * B - n)])
+            keys = jax.vmap(jax.random.PRNGKey)(jnp.asarray(seeds)).reshape(groups, B, 1, -1)
             if 'host' not in self._compiled:  # reused by later runs
                 self._compiled['host'] = (jax.jit(self._start(1)), jax.jit(self._advance))
             start, advance = self._compiled['host']
-            carry = start(reset_keys, jnp.asarray(self.task_index))
+            # Each group is B "members" (own task) of one episode each: carries of shape (1, B, 1).
+            carries = [start(keys[g], jnp.asarray(tasks[g * B:(g + 1) * B])) for g in range(groups)]
+
+            def flat(i, carry):  # field i of a group's carry, one row per world
+                return np.asarray(carry[i]).reshape(B)
             for t in range(self.max_episode_steps):
-                active = np.asarray(carry[1])
-                if not active.any():
+                active = [flat(1, c).any() for c in carries]
+                if not any(active):
                     break
                 key, step_key = jax.random.split(key)
-                actions = np.asarray(policy(np.asarray(carry[0].obs[0]), step_key))
-                carry = advance(carry, jnp.asarray(actions)[None], jnp.int32(t))
-            return {'success': np.asarray(carry[2][0]).astype(np.float32), 'length': np.asarray(carry[3][0])}
+                obs = np.concatenate([np.asarray(c[0].obs).reshape(B, -1) for c in carries])[:n]
+                actions = np.asarray(policy(obs.reshape(M, E, -1), step_key)).reshape(n, -1)
+                actions = np.concatenate([actions, np.repeat(actions[-1:], groups * B - n, axis=0)])
+                for g in range(groups):
+                    if active[g]:
+                        carries[g] = advance(carries[g], jnp.asarray(actions[g * B:(g + 1) * B]).reshape(1, B, 1, -1),
+                                             jnp.int32(t))
+            success = np.concatenate([flat(2, c) for c in carries])[:n].reshape(M, E)
+            length = np.concatenate([flat(3, c) for c in carries])[:n].reshape(M, E)
+            return {'success': success.astype(np.float32), 'length': length}
 
     def run_many(self, policies, actor_params, episode_seeds: np.ndarray, key) -> list[dict]:
         """Roll out every episode once per policy; the same initial states for every policy.
