@@ -30,16 +30,17 @@ def resolve_backend(name: str, env_id: str) -> str:
 
 
 def make_backend(name: str, env_ids: list[str], episodes: int, workers: int | None = None,
-                 max_envs: int | None = None):
-    """workers and max_envs (OGBench envs alive at once) are the cpu backend's; mjx ignores them."""
+                 max_envs: int | None = None, progress: bool = True):
+    """workers and max_envs (OGBench envs alive at once) are the cpu backend's; mjx ignores them. Both show a
+    progress bar of finished episodes unless `progress` is False."""
     name = resolve_backend(name, env_ids[0])
     if name == 'cpu':
         from vgfm_mjx.evaluation.cpu import CPUBackend
 
-        return CPUBackend(env_ids, episodes, workers=workers, max_envs=max_envs)
+        return CPUBackend(env_ids, episodes, workers=workers, max_envs=max_envs, progress=progress)
     from vgfm_mjx.evaluation.mjx import MJXBackend  # raises envs.registry.UnknownEnvError for ids without a port
 
-    return MJXBackend(env_ids, episodes)
+    return MJXBackend(env_ids, episodes, progress=progress)
 
 
 def episode_seeds(member_seeds, episodes: int, eval_round: int) -> np.ndarray:

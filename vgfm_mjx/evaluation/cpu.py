@@ -16,8 +16,10 @@ from __future__ import annotations
 import functools
 import multiprocessing as mp
 import os
+import sys
 
 import numpy as np
+from tqdm.auto import tqdm
 
 from vgfm_mjx.evaluation.cpu_worker import worker_main
 
@@ -56,11 +58,13 @@ def _jitted(policy):
 class CPUBackend:
     name = 'cpu'
 
-    def __init__(self, env_ids: list[str], episodes: int, workers: int | None = None, max_envs: int | None = None):
+    def __init__(self, env_ids: list[str], episodes: int, workers: int | None = None, max_envs: int | None = None,
+                 progress: bool = True):
         """env_ids: one OGBench singletask id per member. Each member gets min(episodes, max_envs // members)
         envs (at least one); `max_envs` defaults to what half of the available memory holds."""
         self.num_members = len(env_ids)
         self.episodes = episodes
+        self.progress = progress
         if max_envs is not None and max_envs < 1:
             raise ValueError(f'max_envs must be >= 1, got {max_envs}')
         max_envs = max_envs or default_max_envs(env_ids)
@@ -117,6 +121,8 @@ class CPUBackend:
         active = np.ones(M * S, bool)
         success = np.zeros((M, E), np.float32)
         lengths = np.zeros((M, E), np.int32)
+        bar = tqdm(total=M * E, unit='episode', desc=f'cpu eval ({M} x {E}, {M * S} envs)', disable=not self.progress,
+                   file=sys.stderr, leave=False)
         for _ in range(self.max_episode_steps * -(-E // S)):  # TimeLimit ends every episode within this
             if not active.any():
                 break
@@ -132,11 +138,13 @@ class CPUBackend:
             success[member[live], episode[live]] = step_success[live]
             lengths[member[live], episode[live]] += 1
             ended = np.flatnonzero(done)
+            bar.update(ended.size)
             episode[ended] += S  # the slot's next episode, if its member has one left
             refill = ended[episode[ended] < E]
             active[ended[episode[ended] >= E]] = False
             if refill.size:
                 obs[refill] = self._reset(refill, seeds[member[refill], episode[refill]])
+        bar.close()
         return {'success': success, 'length': lengths}
 
     def _reset(self, slots: np.ndarray, seeds: np.ndarray) -> np.ndarray:
