@@ -1,6 +1,7 @@
 """One markdown row per task from `envs.parity --json` files: reset statistics, one-step and open-loop
 agreement, rollout KS tests and closed-loop success, as in docs/parity.md's per-task table. Files of the
-same task (e.g. a parity sweep and a rollouts sweep) are merged into its row, later files adding their parts.
+same task (e.g. a parity sweep and a rollouts sweep) are merged into its row, later files adding their parts;
+a closed-loop run (all tasks of a dataset in one file) adds a cell to every task's row.
 
   python bench/parity_table.py docs/runs/sweep/*.json docs/runs/sweep_rollouts/*.json
 """
@@ -29,9 +30,9 @@ def row(r: dict) -> str:
         cells.append(f"{roll['episodes']}×{roll['steps']}: min p {tests[worst]['p']:.2f} ({worst})")
     else:
         cells.append('–')
-    loops = r.get('closed_loop') or []
-    cells.append('; '.join(f"{c['policy']}: " + ', '.join(f"{t['cpu_success']:.2f}/{t['mjx_success']:.2f}"
-                                                          for t in c['tasks']) for c in loops) or '–')
+    loops = r.get('closed_loop_tasks') or []  # this task's rows of closed-loop runs (from any task's file)
+    cells.append('; '.join(f"{t['cpu_success']:.3f}/{t['mjx_success']:.3f} (z {t['z']:+.2f}, {t['episodes']} ep., "
+                           f"{t['policy']})" for t in loops) or '–')
     return '| ' + ' | '.join(cells) + ' |'
 
 
@@ -42,6 +43,12 @@ merged: dict[str, dict] = {}
 for path in sys.argv[1:]:
     with open(path) as f:
         r = json.load(f)
-    merged.setdefault(r['env_id'], {}).update({k: v for k, v in r.items() if v is not None})
+    merged.setdefault(r['env_id'], {}).update({k: v for k, v in r.items() if v is not None and k != 'closed_loop'})
+    for run in r.get('closed_loop') or []:  # one closed-loop run covers every task of the dataset
+        policy = run['policy'].replace('OGBench ', '').replace(' from observations', '')
+        for t in run['tasks']:
+            merged.setdefault(t['env_id'], {'env_id': t['env_id'], 'dtype': r['dtype'], 'device': r.get('device')})
+            merged[t['env_id']].setdefault('closed_loop_tasks', []).append(
+                {**t, 'policy': policy, 'episodes': run['episodes_per_task']})
 for env_id in sorted(merged):
     print(row(merged[env_id]))
