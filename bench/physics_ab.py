@@ -96,7 +96,7 @@ def main(argv=None) -> int:
     if args.obs_out:
         np.save(args.obs_out, obs[variants[-1][0]])
     if args.trace:
-        with jax.profiler.trace(args.trace):
+        with jax.profiler.trace(args.trace, create_perfetto_trace=True):  # what trace_summary.py reads
             jax.block_until_ready(step(s, actions[0]))
     if len(variants) == 1:
         return 0

@@ -18,7 +18,11 @@ def main() -> None:
     p.add_argument('trace_dir')
     p.add_argument('--top', type=int, default=25)
     args = p.parse_args()
-    path = sorted(glob.glob(os.path.join(args.trace_dir, '**', 'perfetto_trace.json.gz'), recursive=True))[-1]
+    found = sorted(glob.glob(os.path.join(args.trace_dir, '**', 'perfetto_trace.json.gz'), recursive=True))
+    if not found:
+        raise SystemExit(f'no perfetto_trace.json.gz under {args.trace_dir}: record it with '
+                         'jax.profiler.trace(dir, create_perfetto_trace=True)')
+    path = found[-1]
     with gzip.open(path) as f:
         trace = json.load(f)
     events = trace['traceEvents'] if isinstance(trace, dict) else trace
