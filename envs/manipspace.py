@@ -137,6 +137,9 @@ class ManipSpaceMjx(MjxEnv):
         self.max_episode_steps = ref.spec.max_episode_steps
         self.mj_model = prepare_model(u._model, impl)
         self.model = mjx.put_model(self.mj_model, impl=impl)
+        if impl == 'warp':  # MuJoCo Warp computes cfrc_ext (the contact feature) only when asked to
+            opt = self.model.opt
+            self.model = self.model.replace(opt=opt.replace(_impl=opt._impl.replace(run_rne_postconstraint=True)))
         if impl == 'jax':
             self.excluded_fixture_pairs = unreachable_fixture_pairs(self.mj_model)
             self.model = exclude_body_pairs(self.model, self.excluded_fixture_pairs)
@@ -197,7 +200,7 @@ class ManipSpaceMjx(MjxEnv):
         model = self.model if model is None else model
         step = physics.step if self.impl == 'jax' else mjx.step
         d = jax.lax.fori_loop(0, self.n_substeps, lambda _, x: step(model, x), d)
-        return mjx.rne_postconstraint(model, d)
+        return mjx.rne_postconstraint(model, d) if self.impl == 'jax' else d  # warp: inside each forward
 
     # ------------------------------------------------------------------------------- observation
     def proprio_obs(self, d):
@@ -221,7 +224,8 @@ class ManipSpaceMjx(MjxEnv):
         return self._solve_arm(pos, yaw, jnp.asarray(self.home_qpos, dtype))
 
     def new_data(self, qpos, model=None):
-        d = mjx.make_data(self.model)  # shapes only; `model` may carry traced per-env fields (scene's locks)
+        # Shapes only; `model` may carry traced per-env fields (scene's locks). Warp makes data from the MjModel.
+        d = mjx.make_data(self.mj_model, impl='warp') if self.impl == 'warp' else mjx.make_data(self.model)
         return mjx.forward(self.model if model is None else model, d.replace(qpos=qpos))
 
     # -------------------------------------------------------------------------------------- step
