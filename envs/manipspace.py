@@ -26,6 +26,11 @@ XYZ_SCALE = 10.0
 GRIPPER_SCALE = 3.0
 ACTION_SCALE = np.array([0.05, 0.05, 0.05, 0.3, 1.0])  # OGBench's unnormalisation of the relative action
 
+# MuJoCo Warp's buffers (impl='warp'): contacts per world (all worlds of a batch share one buffer of this times
+# the batch) and constraint rows per world. Warp's defaults for cube (48 in all, 64 rows) overflow at 16 worlds.
+WARP_CONTACTS_PER_WORLD = 64
+WARP_CONSTRAINTS_PER_WORLD = 256
+
 # What the JAX backend (impl='jax') needs changed in OGBench's model. impl='warp' uses the model unchanged.
 MJX_MODEL_CHANGES = {
     'jax': (
@@ -137,6 +142,7 @@ class ManipSpaceMjx(MjxEnv):
         self.max_episode_steps = ref.spec.max_episode_steps
         self.mj_model = prepare_model(u._model, impl)
         self.model = mjx.put_model(self.mj_model, impl=impl)
+        self.warp_batch = 1  # impl='warp': worlds stepped together (set by whoever vmaps this env; see new_data)
         if impl == 'warp':  # MuJoCo Warp computes cfrc_ext (the contact feature) only when asked to
             opt = self.model.opt
             self.model = self.model.replace(opt=opt.replace(_impl=opt._impl.replace(run_rne_postconstraint=True)))
@@ -224,8 +230,13 @@ class ManipSpaceMjx(MjxEnv):
         return self._solve_arm(pos, yaw, jnp.asarray(self.home_qpos, dtype))
 
     def new_data(self, qpos, model=None):
-        # Shapes only; `model` may carry traced per-env fields (scene's locks). Warp makes data from the MjModel.
-        d = mjx.make_data(self.mj_model, impl='warp') if self.impl == 'warp' else mjx.make_data(self.model)
+        # Shapes only; `model` may carry traced per-env fields (scene's locks). Warp makes data from the MjModel,
+        # with one contact buffer shared by all worlds stepped together: sized for `warp_batch` of them.
+        if self.impl == 'warp':
+            d = mjx.make_data(self.mj_model, impl='warp', naconmax=WARP_CONTACTS_PER_WORLD * self.warp_batch,
+                              njmax=WARP_CONSTRAINTS_PER_WORLD)
+        else:
+            d = mjx.make_data(self.model)
         return mjx.forward(self.model if model is None else model, d.replace(qpos=qpos))
 
     # -------------------------------------------------------------------------------------- step
