@@ -37,11 +37,11 @@ def timed(fn):
     return out, time.perf_counter() - t0
 
 
-def bench_backend(name, env_ids, episodes, agent, params, flow_steps, seeds, workers, precision):
+def bench_backend(name, env_ids, episodes, agent, params, flow_steps, seeds, workers, precision, impl='jax'):
     if name == 'mjx':
         from vgfm_mjx.evaluation.mjx import MJXBackend
 
-        backend, build_s = timed(lambda: MJXBackend(env_ids, episodes, precision=precision))
+        backend, build_s = timed(lambda: MJXBackend(env_ids, episodes, impl=impl, precision=precision))
     else:
         backend, build_s = timed(lambda: make_backend(name, env_ids, episodes, workers))
     try:
@@ -95,6 +95,8 @@ def main(argv=None) -> int:
     p.add_argument('--sequential-episodes', type=int, default=8)
     p.add_argument('--workers', type=int)
     p.add_argument('--mjx-precision', default='float64', choices=['float32', 'float64'])
+    p.add_argument('--mjx-impl', default='jax', choices=['jax', 'warp'],
+                   help="MJX's backend; warp (MuJoCo Warp, manipulation ports) needs --mjx-precision float32")
     p.add_argument('--json')
     args = p.parse_args(argv)
 
@@ -116,9 +118,9 @@ def main(argv=None) -> int:
             row = bench_sequential(args.env, agent, params, args.flow_steps, args.sequential_episodes, total)
         else:
             row = bench_backend(name, env_ids, args.episodes, agent, params, args.flow_steps, seeds, args.workers,
-                                args.mjx_precision)
+                                args.mjx_precision, args.mjx_impl)
             if name == 'mjx':
-                row['precision'] = args.mjx_precision
+                row['precision'], row['impl'] = args.mjx_precision, args.mjx_impl
         row.update(env=args.env, episodes_total=total, flow_steps=args.flow_steps, device=device)
         rows.append(row)
         print(json.dumps(row), flush=True)

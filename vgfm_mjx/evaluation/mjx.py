@@ -36,6 +36,8 @@ class MJXBackend:
 
         if precision not in ('float32', 'float64'):
             raise ValueError(f"precision must be 'float32' or 'float64', got {precision!r}")
+        if impl == 'warp' and precision != 'float32':
+            raise ValueError("impl='warp' (MuJoCo Warp) computes in float32: pass precision='float32'")
         self.precision = precision
         for env_id in dict.fromkeys(env_ids):  # fail before building anything
             if not registry.has_port(env_id):
