@@ -50,8 +50,10 @@ class UnknownEnvError(ValueError):
     pass
 
 
-# Ports whose GPU speed and closed-loop success parity are measured (docs/parity.md); only these are the
-# default evaluation backend ('auto'). Empty until those figures exist.
+# Ports with measured closed-loop success parity whose GPU sweep beats the lockstep cpu backend; only these are
+# the default evaluation backend ('auto'). cube-single has its parity (docs/parity.md, finding 27), but its mjx
+# sweep is 2.3x slower than the cpu backend on a 16-core H100 machine (docs/benchmarks.md, session 8), and
+# antmaze-large's mjx sweep is 1.7x faster but no goal-reaching policy exists to measure success parity.
 DEFAULT_READY: set[str] = set()
 
 

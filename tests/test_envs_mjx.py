@@ -96,7 +96,7 @@ def test_auto_uses_mjx_only_for_default_ready_ports_on_a_gpu(monkeypatch):
 
     env_id = 'cube-single-play-singletask-task2-v0'
     monkeypatch.setattr(jax, 'default_backend', lambda: 'gpu')
-    assert resolve_backend('auto', env_id) == 'cpu'  # a port, but its parity is not measured yet
+    assert resolve_backend('auto', env_id) == 'cpu'  # a port, but not default-ready
     monkeypatch.setattr(registry, 'DEFAULT_READY', {'cube-single-play'})
     assert resolve_backend('auto', env_id) == 'mjx'
     assert resolve_backend('auto', 'antmaze-large-navigate-singletask-v0') == 'cpu'

@@ -18,8 +18,8 @@ BACKENDS = ('auto', 'cpu', 'mjx')
 
 
 def resolve_backend(name: str, env_id: str) -> str:
-    """'auto' -> 'mjx' when JAX runs on a GPU and the environment's MJX port is default-ready (its GPU speed
-    and closed-loop success parity are measured; envs.registry.DEFAULT_READY), else 'cpu'."""
+    """'auto' -> 'mjx' when JAX runs on a GPU and the environment's MJX port is default-ready (success parity
+    measured, and faster than the cpu backend on the GPU machine; envs.registry.DEFAULT_READY), else 'cpu'."""
     if name not in BACKENDS:
         raise ValueError(f'unknown eval backend {name!r}; choose one of {BACKENDS}')
     if name != 'auto':
