@@ -17,7 +17,8 @@
 #                 process, and the kernel breakdown of one more control step (trace_ab_*.txt)
 #   als_cube      bench/physics_ab.py --patch active-line-search at 1600 worlds (docs/parity.md finding 25)
 #   (ab parts run each variant in its own process, ours first; AB_WARMUP=N steps first times later states)
-#   warp_cube     the bench_cube sweep with MJX impl='warp' (MuJoCo Warp, float32, OGBench's model unchanged)
+#   warp_cube     the bench_cube sweep with MJX impl='warp' (MuJoCo Warp, float32, OGBench's model unchanged);
+#                 fails until the mjx backend handles Warp's shared buffers (docs/parity.md, finding 26)
 #   warp_parity   envs.parity cube-single with impl='warp' (needs warp-lang: see the MuJoCo Warp lines below)
 #   kin_cube, kin_scene  bench/physics_ab.py --patch kinematics at 1600 worlds: MJX's fused forward kinematics
 #                 against ours with barriers between tree levels (docs/parity.md finding 24), and the trace
