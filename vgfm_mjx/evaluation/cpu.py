@@ -7,8 +7,9 @@ policy is called once for the whole (members x slots) batch. An episode ends on 
 An OGBench manipulation env holds about 180-230 MB (its model's texture and mesh buffers), so 8 seeds x 50
 episodes of cube would need 70-90 GB at one env per episode. The backend therefore keeps at most `max_envs`
 envs alive: `slots` per member, and slot j of member m plays episodes j, j + slots, j + 2 * slots, ... one
-after another, resetting as soon as its episode ends. Episodes are independent of the slotting (each is
-reset with its own seed); only the policy's per-step random keys are shared differently.
+after another, resetting as soon as its episode ends. Each episode is reset with its own seed, so the slotting
+changes it only through MuJoCo's solver warm start, which OGBench's reset carries over from the env's previous
+episode (about 1e-12, as in one-env sequential evaluation), and through how the policy's per-step keys are shared.
 """
 
 from __future__ import annotations
