@@ -43,3 +43,7 @@ class MjxEnv:
 
     def step(self, state: EnvState, action: jax.Array) -> EnvState:
         raise NotImplementedError
+
+    def size_for_batch(self, worlds: int) -> None:
+        """Called before tracing a program that steps `worlds` envs together (MuJoCo Warp sizes its shared
+        contact buffer by it); nothing to do for impl='jax'."""

@@ -142,7 +142,7 @@ class ManipSpaceMjx(MjxEnv):
         self.max_episode_steps = ref.spec.max_episode_steps
         self.mj_model = prepare_model(u._model, impl)
         self.model = mjx.put_model(self.mj_model, impl=impl)
-        self.warp_batch = 1  # impl='warp': worlds stepped together (set by whoever vmaps this env; see new_data)
+        self.warp_batch = 1  # impl='warp': worlds stepped together (size_for_batch; see new_data)
         if impl == 'warp':  # MuJoCo Warp computes cfrc_ext (the contact feature) only when asked to
             opt = self.model.opt
             self.model = self.model.replace(opt=opt.replace(_impl=opt._impl.replace(run_rne_postconstraint=True)))
@@ -228,6 +228,9 @@ class ManipSpaceMjx(MjxEnv):
         pos = jax.random.uniform(k_pos, (3,), dtype, lo, hi)
         yaw = jax.random.uniform(k_yaw, (), dtype, -jnp.pi, jnp.pi)
         return self._solve_arm(pos, yaw, jnp.asarray(self.home_qpos, dtype))
+
+    def size_for_batch(self, worlds: int) -> None:
+        self.warp_batch = int(worlds)
 
     def new_data(self, qpos, model=None):
         # Shapes only; `model` may carry traced per-env fields (scene's locks). Warp makes data from the MjModel,

@@ -330,8 +330,7 @@ def _run(args) -> int:
     except registry.UnknownEnvError as e:
         print(f'error: {e}', file=sys.stderr)
         return 2
-    if hasattr(env, 'warp_batch'):  # MuJoCo Warp: one contact buffer for the largest batch stepped together
-        env.warp_batch = max(1, args.resets, args.states, args.rollouts[0])
+    env.size_for_batch(max(1, args.resets, args.states, args.rollouts[0]))  # the largest batch stepped together
     out = {'env_id': args.env_id, 'impl': args.impl, 'platform': jax.default_backend(),
            'device': str(jax.devices()[0].device_kind), 'dtype': str(jnp.zeros(()).dtype)}
     if args.resets:

@@ -11,7 +11,7 @@ def test_warp_cube_one_step_matches_ogbench_in_float32():
     from envs.parity import step_agreement
 
     env = registry.make('cube-single-play-singletask-task2-v0', impl='warp')
-    env.warp_batch = 3  # the worlds stepped together below (Warp's shared contact buffer)
+    env.size_for_batch(3)  # the worlds stepped together below (Warp's shared contact buffer)
     out = step_agreement(env, states=3, horizon=2, max_warmup=20, seed=0)
     assert out['states'] == 3
     errors = out['one_step_max_abs_err']

@@ -57,12 +57,6 @@ class MJXBackend:
         self._compiled = {}
         self.last_compile_s = 0.0  # compile time of the last run_many (0 when it reused a program)
 
-    def _size_for(self, worlds: int) -> None:
-        """Tell the env how many worlds its next traced program steps together (MuJoCo Warp's contact buffer
-        is shared by all of them; impl='jax' ignores it)."""
-        if hasattr(self.env, 'warp_batch'):
-            self.env.warp_batch = int(worlds)
-
     def _precision(self):
         """x64 for the env's model, tracing and execution (the model must be uploaded in the same mode)."""
         return jax.enable_x64(True) if self.precision == 'float64' else contextlib.nullcontext()
@@ -133,7 +127,7 @@ class MJXBackend:
             tasks = np.concatenate([np.repeat(self.task_index, E), np.repeat(self.task_index[-1:], groups * B - n)])
             keys = jax.vmap(jax.random.PRNGKey)(jnp.asarray(seeds)).reshape(groups, B, 1, -1)
             if 'host' not in self._compiled:  # reused by later runs
-                self._size_for(B)
+                self.env.size_for_batch(B)
                 self._compiled['host'] = (jax.jit(self._start(1)), jax.jit(self._advance))
             start, advance = self._compiled['host']
             # Each group is B "members" (own task) of one episode each: carries of shape (1, B, 1).
@@ -173,7 +167,7 @@ class MJXBackend:
             step_keys = jax.random.split(key, n_chunks * self.chunk_steps).reshape(n_chunks, self.chunk_steps, -1)
             if policies not in self._compiled:  # compiled ahead of time, so its cost is known apart
                 t0 = time.perf_counter()
-                self._size_for(len(policies) * self.num_members * self.episodes)
+                self.env.size_for_batch(len(policies) * self.num_members * self.episodes)
                 start, chunk = self._programs(policies)
                 carry_shape = jax.eval_shape(start, reset_keys, tasks)
                 start = start.lower(reset_keys, tasks).compile()
