@@ -17,3 +17,37 @@ def test_warp_cube_one_step_matches_ogbench_in_float32():
     errors = out['one_step_max_abs_err']
     assert max(errors.values()) < 1e-4, errors  # measured 6.5e-6 over 16 states (docs/parity.md, finding 26)
     assert sum(out['one_step_mismatches'].values()) == 0
+
+
+def test_mjx_backend_steps_and_freezes_warp_worlds_like_the_env():
+    """The backend's reset and frozen-episode step keep MuJoCo Warp's shared contact buffers intact: its worlds
+    follow a plain vmap of env.step, and a finished world keeps its observation."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from vgfm_mjx.evaluation.mjx import MJXBackend
+
+    backend = MJXBackend(['cube-single-play-singletask-task2-v0'], episodes=2, impl='warp', precision='float32',
+                         max_steps=3, progress=False)
+    env = backend.env
+    env.size_for_batch(2)
+    keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(2)).reshape(1, 2, -1)
+    tasks = jnp.asarray(backend.task_index)
+    carry = jax.jit(backend._start(1))(keys, tasks)
+    advance = jax.jit(backend._advance)
+    direct = jax.vmap(env.reset_task, in_axes=(0, None))(keys[0], tasks[0])
+    step = jax.jit(jax.vmap(env.step))
+    actions = jax.random.uniform(jax.random.PRNGKey(1), (3, 2, 5), minval=-1, maxval=1)
+    np.testing.assert_allclose(carry[0].obs[0, 0], direct.obs, atol=1e-5)  # float32 IK, fused differently
+    for t in range(2):
+        carry = advance(carry, actions[t].reshape(1, 1, 2, 5), jnp.int32(t))
+        direct = step(direct, actions[t])
+        np.testing.assert_allclose(carry[0].obs[0, 0], direct.obs, atol=1e-4)
+    frozen = np.asarray(carry[0].obs[0, 0, 1])
+    carry = (carry[0], carry[1].at[0, 0, 1].set(False)) + tuple(carry[2:])  # world 1 has ended
+    carry = advance(carry, actions[2].reshape(1, 1, 2, 5), jnp.int32(2))
+    direct = step(direct, actions[2])
+    np.testing.assert_allclose(carry[0].obs[0, 0, 0], direct.obs[0], atol=1e-4)
+    np.testing.assert_array_equal(carry[0].obs[0, 0, 1], frozen)
+    assert carry[3].tolist() == [[[3, 2]]]

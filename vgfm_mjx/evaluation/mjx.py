@@ -62,13 +62,16 @@ class MJXBackend:
         return jax.enable_x64(True) if self.precision == 'float64' else contextlib.nullcontext()
 
     def _start(self, num_t: int):
-        """Reset every (member, episode) and repeat the states for `num_t` policies (same starts per T)."""
+        """Reset every (T, member, episode) world; the T copies reset from the same key, so every policy starts
+        from the same states. Resetting per T (rather than broadcasting one reset) keeps MuJoCo Warp's
+        contact buffers, which all worlds share and which carry no batch axis, as they are."""
         env = self.env
+        reset = jax.vmap(jax.vmap(jax.vmap(env.reset_task, in_axes=(0, None))))  # keys (T, M, E), tasks (T, M)
 
         def start(reset_keys, tasks):  # keys (M, E, 2), tasks (M,)
             shape = (num_t,) + reset_keys.shape[:2]
-            first = jax.vmap(lambda k, t: jax.vmap(lambda kk: env.reset_task(kk, t))(k))(reset_keys, tasks)
-            states = jax.tree.map(lambda x: jnp.broadcast_to(x, (num_t,) + x.shape), first)
+            keys = jnp.broadcast_to(reset_keys, (num_t,) + reset_keys.shape)
+            states = reset(keys, jnp.broadcast_to(tasks, (num_t,) + tasks.shape))
             return states, jnp.ones(shape, bool), jnp.zeros(shape, bool), jnp.zeros(shape, jnp.int32)
 
         return start
@@ -78,15 +81,17 @@ class MJXBackend:
         states, active, success, length = carry
         active = active & (t < self.max_episode_steps)  # steps past the limit (a chunk's padding) change nothing
         actions = jnp.clip(actions, -1.0, 1.0)  # OGBench's evaluation clips actions too
-        new = jax.vmap(jax.vmap(jax.vmap(self.env.step)))(states, actions.astype(states.obs.dtype))
 
-        def keep(n, o):
-            mask = active.reshape(active.shape + (1,) * (n.ndim - active.ndim))
-            return jnp.where(mask, n, o)
+        def step_running(state, action, running):  # one world; a finished one keeps its state
+            new = self.env.step(state, action)
+            # Data.where leaves MuJoCo Warp's shared (unbatched) buffers to `new`; they are scratch for the next step.
+            data = new.data.where(~running, state.data)
+            rest = jax.tree.map(lambda n, o: jnp.where(running, n, o), new.replace(data=None), state.replace(data=None))
+            return rest.replace(data=data)
 
-        states = jax.tree.map(keep, new, states)
+        new = jax.vmap(jax.vmap(jax.vmap(step_running)))(states, actions.astype(states.obs.dtype), active)
         success = jnp.where(active, new.success, success)
-        return states, active & ~new.done, success, length + active
+        return new, active & ~new.done, success, length + active
 
     def _programs(self, policies: tuple):
         """(start, chunk): `start` resets every episode; `chunk` advances all of them `self.chunk_steps` control
