@@ -221,11 +221,12 @@ def rollout_statistics(env, episodes: int, steps: int, seed: int, batch: int = 0
 
 def closed_loop_success(env_id: str, episodes: int, seed: int, workers: int | None = None,
                         noises: tuple[float, ...] | None = None, cpu_envs: int = CPU_ENVS,
-                        world_batch: int = 0) -> list[dict]:
+                        world_batch: int = 0, impl: str = 'jax', precision: str = 'float64') -> list[dict]:
     """Part 4 with OGBench's plan oracle, every task of env_id's dataset, both backends, one result per noise
     level. The MJX backend is built once; OGBench's side runs in chunks of at most `cpu_envs` environments
     (one task's episodes at a time): an OGBench manipulation env holds about 230 MB, so the 1,000 episodes of
-    five tasks at once would need 230 GB. `world_batch` > 0 steps the MJX worlds in groups of that size."""
+    five tasks at once would need 230 GB. `world_batch` > 0 steps the MJX worlds in groups of that size; `impl` and
+    `precision` choose the MJX side's physics (MJXBackend)."""
     from envs.oracles import NOISE, CubeOraclePolicy, SceneOraclePolicy
     from vgfm_mjx.evaluation import episode_seeds
     from vgfm_mjx.evaluation.cpu import CPUBackend
@@ -236,7 +237,7 @@ def closed_loop_success(env_id: str, episodes: int, seed: int, workers: int | No
     base = env_id.replace(f'-task{registry.task_number(env_id)}', '') if registry.task_number(env_id) else env_id
     env_ids = [base.replace('-singletask-', f'-singletask-task{t}-') for t in range(1, registry.NUM_TASKS + 1)]
     seeds = episode_seeds(list(range(len(env_ids))), episodes, eval_round=seed)
-    mjx_backend = MJXBackend(env_ids, episodes, progress=False, world_batch=world_batch)
+    mjx_backend = MJXBackend(env_ids, episodes, impl=impl, precision=precision, progress=False, world_batch=world_batch)
     env = mjx_backend.env
     tasks = mjx_backend.task_index
     goals = env.task_goal_xyzs[tasks]
@@ -275,7 +276,7 @@ def closed_loop_success(env_id: str, episodes: int, seed: int, workers: int | No
         times['mjx'] = round(time.perf_counter() - t0, 1)
         out.append({'policy': f'OGBench {name} from observations, noise {noise}',
                     'episodes_per_task': episodes, 'tasks': _success_rows(env_ids, results, episodes),
-                    'seconds': times, 'cpu_envs_at_once': cpu_envs})
+                    'seconds': times, 'cpu_envs_at_once': cpu_envs, 'mjx_impl': impl, 'mjx_precision': precision})
     return out
 
 
@@ -361,7 +362,7 @@ def _run(args) -> int:
     if args.closed_loop:
         out['closed_loop'] = closed_loop_success(args.env_id, args.closed_loop, args.seed, args.workers,
                                                  tuple(args.oracle_noise), cpu_envs=args.cpu_envs,
-                                                 world_batch=rollout_batch)
+                                                 world_batch=rollout_batch, impl=args.impl, precision=args.precision)
         for res in out['closed_loop']:
             print(f"closed loop ({res['policy']}, {args.closed_loop} episodes per task, seconds {res['seconds']}):")
             print(f"{'task':<40} {'cpu':>6} {'mjx':>6} {'z':>6} {'len cpu':>8} {'len mjx':>8} {'len z':>6}")
