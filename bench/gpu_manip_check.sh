@@ -17,8 +17,8 @@
 #                 process, and the kernel breakdown of one more control step (trace_ab_*.txt)
 #   als_cube      bench/physics_ab.py --patch active-line-search at 1600 worlds (docs/parity.md finding 25)
 #   (ab parts run each variant in its own process, ours first; AB_WARMUP=N steps first times later states)
-#   warp_cube, warp_scene  the bench_cube / bench_scene sweep with MJX impl='warp' (MuJoCo Warp, float32,
-#                 OGBench's model unchanged)
+#   warp_cube, warp_scene, warp_ant, warp_humanoid  the bench_* sweep with MJX impl='warp' (MuJoCo Warp,
+#                 float32, OGBench's model unchanged but for MJX_MODEL_CHANGES['warp'])
 #   warp_cl_cube_single, warp_cl_cube_double, warp_cl_scene  the cl_* parts with the MJX side in MuJoCo Warp
 #   warp_parity   envs.parity cube-single with impl='warp' (needs warp-lang: see the MuJoCo Warp lines below)
 #   kin_cube, kin_scene  bench/physics_ab.py --patch kinematics at 1600 worlds: MJX's fused forward kinematics
@@ -88,6 +88,8 @@ for part in ${PARTS:-bench_cube cube_single bench_ant antmaze cube_double scene}
     bench_cube) bench cube cube-single-play-singletask-task2-v0 ${!lim:-200} ;;
     warp_cube) bench cube_warp cube-single-play-singletask-task2-v0 ${!lim:-200} "--backends mjx --mjx-impl warp --mjx-precision float32" ;;
     warp_scene) bench scene_warp scene-play-singletask-task2-v0 ${!lim:-300} "--backends mjx --mjx-impl warp --mjx-precision float32" ;;
+    warp_ant) bench ant_warp antmaze-large-navigate-singletask-task1-v0 ${!lim:-200} "--backends mjx --mjx-impl warp --mjx-precision float32" ;;
+    warp_humanoid) bench humanoid_warp humanoidmaze-medium-navigate-singletask-task1-v0 ${!lim:-250} "--backends mjx --mjx-impl warp --mjx-precision float32" ;;
     warp_cl_cube_single) parity warp_cl_cube_single cube-single-play-singletask-task2-v0 ${!lim:-300} "$CL_ONLY $WARP" ;;
     warp_cl_cube_double) parity warp_cl_cube_double cube-double-play-singletask-task2-v0 ${!lim:-300} "$CL_ONLY $WARP" ;;
     warp_cl_scene) parity warp_cl_scene scene-play-singletask-task2-v0 ${!lim:-400} "$CL_ONLY $WARP" ;;

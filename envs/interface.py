@@ -10,6 +10,7 @@ from typing import Any
 import flax.struct
 import jax
 import jax.numpy as jnp
+from mujoco import mjx
 
 
 class EnvState(flax.struct.PyTreeNode):
@@ -37,6 +38,13 @@ class MjxEnv:
     observation_size: int
     action_size: int = 5
     max_episode_steps: int
+    impl: str = 'jax'  # MJX's 'jax' or 'warp' (MuJoCo Warp); subclasses set mj_model and model (mjx.put_model)
+    # MuJoCo Warp keeps one contact buffer for all worlds stepped together (naconmax), sized per world here and
+    # multiplied by `warp_batch`; constraint rows are per world. Warp drops contacts past naconmax: its defaults
+    # for cube (48 in all, 64 rows) overflow at 16 worlds.
+    warp_contacts_per_world: int = 64
+    warp_constraints_per_world: int = 256
+    warp_batch: int = 1
 
     def reset(self, key: jax.Array) -> EnvState:
         raise NotImplementedError
@@ -45,5 +53,14 @@ class MjxEnv:
         raise NotImplementedError
 
     def size_for_batch(self, worlds: int) -> None:
-        """Called before tracing a program that steps `worlds` envs together (MuJoCo Warp sizes its shared
-        contact buffer by it); nothing to do for impl='jax'."""
+        """Called before tracing a program that steps `worlds` envs together: MuJoCo Warp sizes its shared
+        contact buffer by it (blank_data); impl='jax' ignores it."""
+        self.warp_batch = int(worlds)
+
+    def blank_data(self):
+        """mjx.make_data for this env's impl (shapes only). Warp makes data from the MjModel, with its contact
+        buffer sized for `warp_batch` worlds."""
+        if self.impl == 'warp':
+            return mjx.make_data(self.mj_model, impl='warp', naconmax=self.warp_contacts_per_world * self.warp_batch,
+                                 njmax=self.warp_constraints_per_world)
+        return mjx.make_data(self.model)

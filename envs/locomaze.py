@@ -38,14 +38,22 @@ MJX_MODEL_CHANGES = {
          "subtree_linvel of the torso (sensors do not act on the dynamics; the acceleration-stage ones would cost "
          "an extra pass per substep)"),
     ),
-    'warp': ("OGBench's unused 'init_qpos' numeric is deleted",),
+    'warp': (
+        "OGBench's unused 'init_qpos' numeric is deleted",
+        ("humanoid: its sensors other than torso_subtreelinvel (the observation's one sensor value) are deleted; "
+         "they do not act on the dynamics"),
+    ),
 }
+# The sensor the humanoid's observation reads (impl='warp' keeps it; MuJoCo Warp has no mjx.subtree_vel).
+HUMANOID_SENSOR = 'torso_subtreelinvel'
 
 
 def recompile_for_mjx(xml_path: str, impl: str, max_geom_pairs: int | None = MAX_GEOM_PAIRS,
-                      drop_sensors: bool = False, walls_collide: bool = True) -> mujoco.MjModel:
-    """OGBench's maze XML compiled again with the changes of MJX_MODEL_CHANGES[impl]; `walls_collide=False`
-    (the humanoid's reset test, run away from all walls) takes the walls out of collision detection."""
+                      drop_sensors: bool = False, walls_collide: bool = True,
+                      keep_sensors: tuple[str, ...] = ()) -> mujoco.MjModel:
+    """OGBench's maze XML compiled again with the changes of MJX_MODEL_CHANGES[impl]; `drop_sensors` deletes
+    the sensors not named in `keep_sensors`; `walls_collide=False` (the humanoid's reset test, run away from all
+    walls) takes the walls out of collision detection."""
     if impl not in MJX_MODEL_CHANGES:
         raise ValueError(f"impl must be one of {list(MJX_MODEL_CHANGES)}, got {impl!r}")
     spec = mujoco.MjSpec.from_file(xml_path)
@@ -54,7 +62,8 @@ def recompile_for_mjx(xml_path: str, impl: str, max_geom_pairs: int | None = MAX
             spec.delete(numeric)
     if drop_sensors:
         for sensor in list(spec.sensors):
-            spec.delete(sensor)
+            if sensor.name not in keep_sensors:
+                spec.delete(sensor)
     if not walls_collide:
         for geom in spec.geoms:
             if geom.name.startswith('block_'):
@@ -73,18 +82,22 @@ class LocoMazeMjx(MjxEnv):
     `physics_step`."""
 
     drop_sensors = False
+    warp_sensors: tuple[str, ...] = ()  # sensors kept with impl='warp' when drop_sensors
 
     def __init__(self, env_id: str, impl: str = 'jax', success_timing: str = 'pre',
                  max_geom_pairs: int | None = None):
         if success_timing not in ('pre', 'post'):
             raise ValueError("success_timing must be 'pre' (OGBench >= 1.2) or 'post' (before 1.2)")
         self.env_id, self.impl, self.success_timing = env_id, impl, success_timing
+        if impl == 'warp':
+            from envs import physics_warp  # noqa: F401  (C MuJoCo's plane-capsule frame, before any Warp step)
         ref = make_ogbench_env(env_id)
         u = ref.unwrapped
         self.reference = ref
         self.max_episode_steps = ref.spec.max_episode_steps
         k = MAX_GEOM_PAIRS if max_geom_pairs is None else max_geom_pairs
-        self.mj_model = recompile_for_mjx(u.fullpath, impl, k, drop_sensors=self.drop_sensors)
+        self.mj_model = recompile_for_mjx(u.fullpath, impl, k, drop_sensors=self.drop_sensors,
+                                          keep_sensors=self.warp_sensors if impl == 'warp' else ())
         self.model = mjx.put_model(self.mj_model, impl=impl)
         self.n_substeps = int(u.frame_skip)
         self.task_id = int(u.cur_task_id)
@@ -131,7 +144,7 @@ class LocoMazeMjx(MjxEnv):
         k_agent, k_xy = jax.random.split(key)
         qpos, qvel = self.agent_reset(k_agent)
         qpos = self.place(qpos, k_xy, task_index)
-        d = self._forward(mjx.make_data(self.model).replace(qpos=qpos, qvel=qvel))
+        d = self._forward(self.blank_data().replace(qpos=qpos, qvel=qvel))
         extras = {'goal_xy': jnp.asarray(self.task_goal_xy, _dtype())[task_index]}
         return EnvState.initial(d, self.observation(d), extras)
 
@@ -163,7 +176,7 @@ class LocoMazeMjx(MjxEnv):
 
     def state_from_arrays(self, a: dict) -> EnvState:
         dtype = _dtype()
-        d = mjx.make_data(self.model).replace(
+        d = self.blank_data().replace(
             qpos=jnp.asarray(a['qpos'], dtype), qvel=jnp.asarray(a['qvel'], dtype),
             time=jnp.asarray(a['time'], dtype), qacc_warmstart=jnp.asarray(a['qacc_warmstart'], dtype))
         d = self._forward(d)
@@ -231,6 +244,7 @@ class HumanoidMazeMjx(LocoMazeMjx):
     observation are those of the new state). Reset: rejection-sampled until no contact, at xy = (0, 0)."""
 
     drop_sensors = True
+    warp_sensors = (HUMANOID_SENSOR,)
     EXTREMITIES = ('left_hand', 'left_foot', 'right_hand', 'right_foot')
     MAX_RESET_TRIES = 64
 
@@ -240,10 +254,14 @@ class HumanoidMazeMjx(LocoMazeMjx):
         self.torso, self.head = m.body('torso').id, m.body('head').id
         self.extremities = np.array([m.body(n).id for n in self.EXTREMITIES])
         self.hinge_range = np.asarray(m.jnt_range[1:], np.float64)  # joints 1.. are the hinges, in qpos order
-        # The reset test runs at xy = (0, 0), 2 m or more from any wall: walls out, all limb pairs in.
-        check = recompile_for_mjx(self.reference.unwrapped.fullpath, self.impl, None, drop_sensors=True,
+        # The reset test runs at xy = (0, 0), 2 m or more from any wall: walls out, all limb pairs in. It is
+        # collision detection only, in MJX-JAX for either impl (its contacts are per world, Warp's are not).
+        check = recompile_for_mjx(self.reference.unwrapped.fullpath, 'jax', None, drop_sensors=True,
                                   walls_collide=False)
-        self.reset_check_model = mjx.put_model(check, impl=self.impl)
+        self.reset_check_model = mjx.put_model(check, impl='jax')
+        if self.impl == 'warp':
+            sensor = m.sensor(HUMANOID_SENSOR)
+            self.com_vel_sensor = slice(int(m.sensor_adr[sensor.id]), int(m.sensor_adr[sensor.id]) + 3)
 
     def observation_blocks(self) -> dict[str, slice]:
         return {'root_xy': slice(0, 2), 'joint_pos': slice(2, 23), 'head_height': slice(23, 24),
@@ -289,7 +307,10 @@ class HumanoidMazeMjx(LocoMazeMjx):
 
     def observation(self, d):
         """OGBench's get_ob from a state whose kinematics and com velocities are current."""
-        com_vel = mjx.subtree_vel(self.model, d)._impl.subtree_linvel[self.torso]  # = torso_subtreelinvel
+        if self.impl == 'warp':
+            com_vel = d.sensordata[self.com_vel_sensor]
+        else:
+            com_vel = mjx.subtree_vel(self.model, d)._impl.subtree_linvel[self.torso]  # = torso_subtreelinvel
         rot = d.xmat[self.torso]
         limbs = (d.xpos[self.extremities] - d.xpos[self.torso]) @ rot  # torso frame (row vector x R)
         return jnp.concatenate([d.qpos[:2], d.qpos[7:], d.xpos[self.head, 2:3], limbs.reshape(-1), rot[2],
@@ -297,6 +318,9 @@ class HumanoidMazeMjx(LocoMazeMjx):
 
     def physics_step(self, d, action):
         d = super().physics_step(d, action)
-        # mj_step1 of OGBench's DMC-style step: kinematics and com velocities of the new state
+        # mj_step1 of OGBench's DMC-style step: kinematics and com velocities of the new state. MuJoCo Warp
+        # has no separate com_vel: its forward (a superset; qacc_warmstart is left alone) also fills the sensor.
         m = self.model
+        if self.impl == 'warp':
+            return mjx.forward(m, d)
         return mjx.com_vel(m, mjx.com_pos(m, mjx.kinematics(m, d)))

@@ -26,11 +26,6 @@ XYZ_SCALE = 10.0
 GRIPPER_SCALE = 3.0
 ACTION_SCALE = np.array([0.05, 0.05, 0.05, 0.3, 1.0])  # OGBench's unnormalisation of the relative action
 
-# MuJoCo Warp's buffers (impl='warp'): contacts per world (all worlds of a batch share one buffer of this times
-# the batch) and constraint rows per world. Warp's defaults for cube (48 in all, 64 rows) overflow at 16 worlds.
-WARP_CONTACTS_PER_WORLD = 64
-WARP_CONSTRAINTS_PER_WORLD = 256
-
 # What the JAX backend (impl='jax') needs changed in OGBench's model. impl='warp' uses the model unchanged.
 MJX_MODEL_CHANGES = {
     'jax': (
@@ -135,6 +130,8 @@ class ManipSpaceMjx(MjxEnv):
             raise ValueError("success_timing must be 'pre' (OGBench >= 1.2) or 'post' (before 1.2)")
         self.env_id = env_id
         self.impl = impl
+        if impl == 'warp':
+            from envs import physics_warp  # noqa: F401  (C MuJoCo's plane-capsule frame, before any Warp step)
         self.success_timing = success_timing
         ref = make_ogbench_env(env_id)
         u = ref.unwrapped
@@ -142,7 +139,6 @@ class ManipSpaceMjx(MjxEnv):
         self.max_episode_steps = ref.spec.max_episode_steps
         self.mj_model = prepare_model(u._model, impl)
         self.model = mjx.put_model(self.mj_model, impl=impl)
-        self.warp_batch = 1  # impl='warp': worlds stepped together (size_for_batch; see new_data)
         if impl == 'warp':  # MuJoCo Warp computes cfrc_ext (the contact feature) only when asked to
             opt = self.model.opt
             self.model = self.model.replace(opt=opt.replace(_impl=opt._impl.replace(run_rne_postconstraint=True)))
@@ -229,18 +225,9 @@ class ManipSpaceMjx(MjxEnv):
         yaw = jax.random.uniform(k_yaw, (), dtype, -jnp.pi, jnp.pi)
         return self._solve_arm(pos, yaw, jnp.asarray(self.home_qpos, dtype))
 
-    def size_for_batch(self, worlds: int) -> None:
-        self.warp_batch = int(worlds)
-
     def new_data(self, qpos, model=None):
-        # Shapes only; `model` may carry traced per-env fields (scene's locks). Warp makes data from the MjModel,
-        # with one contact buffer shared by all worlds stepped together: sized for `warp_batch` of them.
-        if self.impl == 'warp':
-            d = mjx.make_data(self.mj_model, impl='warp', naconmax=WARP_CONTACTS_PER_WORLD * self.warp_batch,
-                              njmax=WARP_CONSTRAINTS_PER_WORLD)
-        else:
-            d = mjx.make_data(self.model)
-        return mjx.forward(self.model if model is None else model, d.replace(qpos=qpos))
+        # `model` may carry traced per-env fields (scene's locks)
+        return mjx.forward(self.model if model is None else model, self.blank_data().replace(qpos=qpos))
 
     # -------------------------------------------------------------------------------------- step
     def task_successes(self, d, extras):
