@@ -161,6 +161,17 @@ def _locomotion_features(env, qpos, start_qpos, ncon) -> dict:
     return out
 
 
+def contacts_within_margin(data, worlds: int) -> np.ndarray:
+    """Per world, the contacts with distance below their margin (C MuJoCo's ncon) in batched MJX data."""
+    impl = data._impl
+    if hasattr(impl, 'contact'):  # MJX-JAX: fixed contact slots per world
+        return np.sum(np.asarray(impl.contact.dist) < np.asarray(impl.contact.includemargin), axis=1)
+    # MuJoCo Warp: one buffer for all worlds, its first nacon entries in use, each tagged with its world
+    used = np.arange(impl.contact__dist.shape[0]) < int(np.asarray(impl.nacon).reshape(-1)[0])
+    within = used & (np.asarray(impl.contact__dist) < np.asarray(impl.contact__includemargin))
+    return np.bincount(np.asarray(impl.contact__worldid)[within], minlength=worlds)
+
+
 def rollout_statistics(env, episodes: int, steps: int, seed: int, batch: int = 0) -> dict:
     """Measurement 4 for locomotion until a policy exists: the same smoothed random torques (one sequence per
     episode, shared by both) from each env's own reset distribution, `steps` control steps; per feature the
@@ -194,16 +205,18 @@ def rollout_statistics(env, episodes: int, steps: int, seed: int, batch: int = 0
         return jax.vmap(lambda d: mjx.forward(env.model, d))(data)
 
     acts = jnp.asarray(actions.swapaxes(0, 1), state.obs.dtype)  # (steps, episodes, size)
-    size = episodes if batch <= 0 else min(batch, episodes)
+    # MuJoCo Warp: one program (its contact buffer, shared by the worlds, has no episode axis to slice)
+    size = episodes if batch <= 0 or env.impl == 'warp' else min(batch, episodes)
     groups = -(-episodes // size)
-    idx = np.minimum(np.arange(groups * size), episodes - 1)  # the last group padded with the last episode
-    data0, acts = jax.tree.map(lambda x: x[idx], state.data), acts[:, idx]
+    data0 = state.data
+    if groups > 1:
+        idx = np.minimum(np.arange(groups * size), episodes - 1)  # the last group padded with the last episode
+        data0, acts = jax.tree.map(lambda x: x[idx], state.data), acts[:, idx]
     final_qpos, mjx_ncon = [], []
     for g in range(groups):
         sl = slice(g * size, (g + 1) * size)
-        data = rollout(jax.tree.map(lambda x, sl=sl: x[sl], data0), acts[:, sl])
-        con = data._impl.contact
-        mjx_ncon.append(np.sum(np.asarray(con.dist) < np.asarray(con.includemargin), axis=1))
+        data = rollout(data0 if groups == 1 else jax.tree.map(lambda x, sl=sl: x[sl], data0), acts[:, sl])
+        mjx_ncon.append(contacts_within_margin(data, size))
         final_qpos.append(np.asarray(data.qpos, np.float64))
     final_qpos, mjx_ncon = np.concatenate(final_qpos)[:episodes], np.concatenate(mjx_ncon)[:episodes]
     mjx_f = _locomotion_features(env, final_qpos, start_m, mjx_ncon)

@@ -51,3 +51,44 @@ def test_mjx_backend_steps_and_freezes_warp_worlds_like_the_env():
     np.testing.assert_allclose(carry[0].obs[0, 0, 0], direct.obs[0], atol=1e-4)
     np.testing.assert_array_equal(carry[0].obs[0, 0, 1], frozen)
     assert carry[3].tolist() == [[[3, 2]]]
+
+
+def test_warp_plane_capsule_contact_frame_is_c_mujocos():
+    """With envs.physics_warp, MuJoCo Warp's plane-capsule contacts of a steep capsule (70 degrees, where Warp's
+    own code falls back to a fixed tangent) have C MuJoCo's frames, distances and points."""
+    import jax
+    import mujoco
+    import numpy as np
+    from mujoco import mjx
+
+    import envs.physics_warp  # noqa: F401
+
+    xml = """<mujoco><worldbody><geom type="plane" size="1 1 .1"/>
+    <body pos="0 0 .18" euler="0 20 35"><freejoint/><geom type="capsule" size=".03 .2"/></body>
+    </worldbody></mujoco>"""
+    m = mujoco.MjModel.from_xml_string(xml)
+    d = mujoco.MjData(m)
+    mujoco.mj_forward(m, d)
+    assert d.ncon == 1
+    mx = mjx.put_model(m, impl='warp')
+    dx = jax.jit(mjx.forward)(mx, mjx.make_data(m, impl='warp'))
+    n = int(np.asarray(dx._impl.nacon).reshape(-1)[0])
+    dist = np.asarray(dx._impl.contact__dist)[:n]
+    i = int(np.argmin(dist))
+    np.testing.assert_allclose(dist[i], d.contact.dist[0], atol=1e-6)
+    np.testing.assert_allclose(np.asarray(dx._impl.contact__pos)[i], d.contact.pos[0], atol=1e-6)
+    np.testing.assert_allclose(np.asarray(dx._impl.contact__frame)[i].reshape(-1), d.contact.frame[0], atol=1e-6)
+
+
+@pytest.mark.parametrize('env_id', ['antmaze-large-navigate-singletask-task1-v0',
+                                    'humanoidmaze-medium-navigate-singletask-task1-v0'])
+def test_warp_locomotion_one_step_matches_ogbench(env_id):
+    from envs import registry
+    from envs.parity import step_agreement
+
+    env = registry.make(env_id, impl='warp')
+    env.size_for_batch(4)
+    out = step_agreement(env, states=4, horizon=1, max_warmup=20, seed=0)
+    errors = out['one_step_max_abs_err']
+    assert max(errors.values()) < 2e-3, errors  # float32; the JAX frame of Warp gave 0.1-0.5 on the ant
+    assert sum(out['one_step_mismatches'].values()) == 0
