@@ -37,6 +37,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument('--eval-workers', type=int, help='processes for the cpu backend (default: all cores)')
     p.add_argument('--eval-max-envs', type=int,
                    help='cpu backend: OGBench envs alive at once, reused for further episodes (default: what half the free memory holds)')
+    p.add_argument('--eval-mjx-impl', choices=['jax', 'warp'],
+                   help="mjx backend: MJX-JAX in float64 (default) or MuJoCo Warp in float32 (pip install -e '.[warp]'; docs/parity.md)")
     p.add_argument('--flow-steps', type=int, help="T, Euler steps at evaluation (default: the group's preset)")
     p.add_argument('--target-flow-steps', type=int, help='T for the TD-target actions (default: = --flow-steps)')
     p.add_argument('--log-interval', type=int, help='gradient steps per compiled chunk / log row (default 1000)')
@@ -78,7 +80,8 @@ def make_config(args, base=None):
     agent = base.agent.replace(**{k: v for k, v in agent_overrides.items() if v is not None})
     overrides = {
         'env_id': env_id, 'steps': args.steps, 'eval_interval': args.eval_interval, 'eval_episodes': args.eval_episodes,
-        'eval_backend': args.eval_backend, 'eval_workers': args.eval_workers, 'eval_max_envs': args.eval_max_envs, 'log_interval': args.log_interval,
+        'eval_backend': args.eval_backend, 'eval_workers': args.eval_workers, 'eval_max_envs': args.eval_max_envs,
+        'eval_mjx_impl': args.eval_mjx_impl, 'log_interval': args.log_interval,
         'dataset_dir': args.dataset_dir, 'alphas': tuple(args.alpha) if args.alpha else None,
         'tasks': tuple(args.tasks) if args.tasks else ((task_id.task,) if args.env else None),
     }

@@ -113,7 +113,7 @@ def train(cfg: RunConfig, run_dir: str, resume: bool = False, data=None, progres
                     if backend is None:
                         bar.set_description('building eval envs')
                         backend = make_backend(cfg.eval_backend, env_ids, cfg.eval_episodes, cfg.eval_workers,
-                                               cfg.eval_max_envs, progress)
+                                               cfg.eval_max_envs, progress, cfg.eval_mjx_impl)
                     bar.set_description('evaluating')
                     seeds = episode_seeds(member_seeds, cfg.eval_episodes, eval_round=step)
                     key = jax.random.fold_in(jax.random.PRNGKey(1_000_003), step)

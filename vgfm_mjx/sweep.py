@@ -46,14 +46,14 @@ def load_actor_params(run_dir: str, step: int, ckpt: Checkpointer | None = None)
 
 def sweep(run_dir: str, flow_steps: list[int], which: str = 'latest', episodes: int | None = None,
           backend_name: str | None = None, workers: int | None = None, out_dir: str | None = None,
-          max_envs: int | None = None) -> dict:
+          max_envs: int | None = None, mjx_impl: str | None = None) -> dict:
     ckpt = Checkpointer(run_dir, create=False)
     steps = select_steps(ckpt.steps(), which)
     cfg, agent, first_params, members = load_actor_params(run_dir, steps[0], ckpt)
     episodes = episodes or cfg.eval_episodes or 50
     env_ids = [cfg.task_id.with_task(m['task']).env_id for m in members]
     backend = make_backend(backend_name or cfg.eval_backend, env_ids, episodes, workers,
-                           max_envs or cfg.eval_max_envs)
+                           max_envs or cfg.eval_max_envs, mjx_impl=mjx_impl or cfg.eval_mjx_impl)
     per_step = {}
     try:
         for step in steps:

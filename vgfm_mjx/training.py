@@ -42,6 +42,7 @@ class RunConfig:
     eval_backend: str = 'auto'  # 'auto' | 'cpu' | 'mjx' (vgfm_mjx.evaluation.resolve_backend)
     eval_workers: int | None = None
     eval_max_envs: int | None = None  # cpu backend: OGBench envs alive at once (default: half the free memory)
+    eval_mjx_impl: str = 'jax'  # mjx backend: 'jax' (float64) or 'warp' (MuJoCo Warp, float32; needs warp-lang)
     dataset_dir: str | None = None
     agent: VGFMConfig = VGFMConfig()
 
@@ -70,7 +71,7 @@ class RunConfig:
 
 
 # Fields that may differ between a run and its resumption (they do not change the trained parameters).
-RESUMABLE_FIELDS = ('steps', 'eval_workers', 'eval_max_envs', 'dataset_dir', 'eval_backend')
+RESUMABLE_FIELDS = ('steps', 'eval_workers', 'eval_max_envs', 'dataset_dir', 'eval_backend', 'eval_mjx_impl')
 
 
 def config_differences(saved: RunConfig, current: RunConfig) -> dict:

@@ -15,6 +15,7 @@ constraints): from some states a 25-substep control step diverges from OGBench b
 from __future__ import annotations
 
 import contextlib
+import importlib.util
 import sys
 import time
 
@@ -38,6 +39,9 @@ class MJXBackend:
             raise ValueError(f"precision must be 'float32' or 'float64', got {precision!r}")
         if impl == 'warp' and precision != 'float32':
             raise ValueError("impl='warp' (MuJoCo Warp) computes in float32: pass precision='float32'")
+        if impl == 'warp' and importlib.util.find_spec('warp') is None:
+            raise ValueError("impl='warp' (MuJoCo Warp) needs the warp-lang package: pip install -e '.[warp]' "
+                             "(a CUDA GPU for speed), or use impl='jax'")
         self.precision = precision
         for env_id in dict.fromkeys(env_ids):  # fail before building anything
             if not registry.has_port(env_id):
