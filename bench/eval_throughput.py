@@ -37,7 +37,8 @@ def timed(fn):
     return out, time.perf_counter() - t0
 
 
-def bench_backend(name, env_ids, episodes, agent, params, flow_steps, seeds, workers, precision, impl='jax'):
+def bench_backend(name, env_ids, episodes, agent, params, flow_steps, seeds, workers, precision, impl='jax',
+                  repeats=1):
     if name == 'mjx':
         from vgfm_mjx.evaluation.mjx import MJXBackend
 
@@ -49,6 +50,10 @@ def bench_backend(name, env_ids, episodes, agent, params, flow_steps, seeds, wor
         res, first_s = timed(lambda: evaluate(backend, agent, params, flow_steps, key, seeds))
         compile_s = getattr(backend, 'last_compile_s', 0.0)  # mjx compiles ahead of time inside the call
         row = {'backend': name, 'build_s': build_s, 'compile_s': compile_s, 'run_s': first_s - compile_s}
+        if repeats > 1:  # the same sweep again (MuJoCo Warp builds its kernels at their first launch, in run 1)
+            runs = [first_s - compile_s] + [timed(lambda: evaluate(backend, agent, params, flow_steps, key, seeds))[1]
+                                            for _ in range(repeats - 1)]
+            row.update(run_s=runs[-1], first_run_s=runs[0], runs_s=runs)
         row['env_steps'] = int(sum(r['length'].sum() for r in res.values()))
         row['mean_success'] = float(np.mean([r['success'].mean() for r in res.values()]))
         return row
@@ -96,7 +101,9 @@ def main(argv=None) -> int:
     p.add_argument('--workers', type=int)
     p.add_argument('--mjx-precision', default='float64', choices=['float32', 'float64'])
     p.add_argument('--mjx-impl', default='jax', choices=['jax', 'warp'],
-                   help="MJX's backend; warp (MuJoCo Warp, manipulation ports) needs --mjx-precision float32")
+                   help="MJX's backend; warp (MuJoCo Warp) needs --mjx-precision float32")
+    p.add_argument('--mjx-repeats', type=int, default=1,
+                   help='run the mjx sweep this many times and report the last (the first includes Warp kernel builds)')
     p.add_argument('--json')
     args = p.parse_args(argv)
 
@@ -118,7 +125,7 @@ def main(argv=None) -> int:
             row = bench_sequential(args.env, agent, params, args.flow_steps, args.sequential_episodes, total)
         else:
             row = bench_backend(name, env_ids, args.episodes, agent, params, args.flow_steps, seeds, args.workers,
-                                args.mjx_precision, args.mjx_impl)
+                                args.mjx_precision, args.mjx_impl, args.mjx_repeats if name == 'mjx' else 1)
             if name == 'mjx':
                 row['precision'], row['impl'] = args.mjx_precision, args.mjx_impl
         row.update(env=args.env, episodes_total=total, flow_steps=args.flow_steps, device=device)

@@ -86,10 +86,10 @@ for part in ${PARTS:-bench_cube cube_single bench_ant antmaze cube_double scene}
     kin_cube) ab kin_cube cube-single-play-singletask-task2-v0 ${!lim:-150} kinematics ;;
     kin_scene) ab kin_scene scene-play-singletask-task2-v0 ${!lim:-200} kinematics ;;
     bench_cube) bench cube cube-single-play-singletask-task2-v0 ${!lim:-200} ;;
-    warp_cube) bench cube_warp cube-single-play-singletask-task2-v0 ${!lim:-200} "--backends mjx --mjx-impl warp --mjx-precision float32" ;;
-    warp_scene) bench scene_warp scene-play-singletask-task2-v0 ${!lim:-300} "--backends mjx --mjx-impl warp --mjx-precision float32" ;;
-    warp_ant) bench ant_warp antmaze-large-navigate-singletask-task1-v0 ${!lim:-200} "--backends mjx --mjx-impl warp --mjx-precision float32" ;;
-    warp_humanoid) bench humanoid_warp humanoidmaze-medium-navigate-singletask-task1-v0 ${!lim:-250} "--backends mjx --mjx-impl warp --mjx-precision float32" ;;
+    warp_cube) bench cube_warp cube-single-play-singletask-task2-v0 ${!lim:-200} "--backends mjx --mjx-impl warp --mjx-precision float32 --mjx-repeats 2" ;;
+    warp_scene) bench scene_warp scene-play-singletask-task2-v0 ${!lim:-300} "--backends mjx --mjx-impl warp --mjx-precision float32 --mjx-repeats 2" ;;
+    warp_ant) bench ant_warp antmaze-large-navigate-singletask-task1-v0 ${!lim:-200} "--backends mjx --mjx-impl warp --mjx-precision float32 --mjx-repeats 2" ;;
+    warp_humanoid) bench humanoid_warp humanoidmaze-medium-navigate-singletask-task1-v0 ${!lim:-250} "--backends mjx --mjx-impl warp --mjx-precision float32 --mjx-repeats 2" ;;
     warp_cl_cube_single) parity warp_cl_cube_single cube-single-play-singletask-task2-v0 ${!lim:-300} "$CL_ONLY $WARP" ;;
     warp_cl_cube_double) parity warp_cl_cube_double cube-double-play-singletask-task2-v0 ${!lim:-300} "$CL_ONLY $WARP" ;;
     warp_cl_scene) parity warp_cl_scene scene-play-singletask-task2-v0 ${!lim:-400} "$CL_ONLY $WARP" ;;
