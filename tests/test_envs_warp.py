@@ -92,3 +92,29 @@ def test_warp_locomotion_one_step_matches_ogbench(env_id):
     errors = out['one_step_max_abs_err']
     assert max(errors.values()) < 2e-3, errors  # float32; the JAX frame of Warp gave 0.1-0.5 on the ant
     assert sum(out['one_step_mismatches'].values()) == 0
+
+
+@pytest.mark.parametrize('gap', [0.008, -0.003])
+def test_warp_capsule_box_contacts_within_margin_are_c_mujocos(gap):
+    """A capsule beside a wall box, inside the geoms' summed margin (the ant's legs and the maze walls) or
+    touching it: MuJoCo Warp has C MuJoCo's contacts (MJX-JAX needed envs.physics for this) and accelerations."""
+    import jax
+    import mujoco
+    import numpy as np
+    from mujoco import mjx
+
+    xml = f"""<mujoco><option gravity="0 0 0"/><worldbody><geom type="box" size=".1 .5 .5" margin=".01"/>
+    <body pos="{0.13 + gap} 0 0" euler="30 0 0"><freejoint/><geom type="capsule" size=".03 .2" margin=".01"/></body>
+    </worldbody></mujoco>"""
+    m = mujoco.MjModel.from_xml_string(xml)
+    d = mujoco.MjData(m)
+    mujoco.mj_forward(m, d)
+    assert d.ncon == 2
+    dx = jax.jit(mjx.forward)(mjx.put_model(m, impl='warp'), mjx.make_data(m, impl='warp'))
+    n = int(np.asarray(dx._impl.nacon).reshape(-1)[0])
+    assert n == 2
+    order = np.argsort(np.asarray(dx._impl.contact__pos)[:n, 1])
+    c_order = np.argsort(d.contact.pos[:, 1])
+    np.testing.assert_allclose(np.asarray(dx._impl.contact__dist)[:n][order], d.contact.dist[c_order], atol=1e-6)
+    np.testing.assert_allclose(np.asarray(dx._impl.contact__pos)[:n][order], d.contact.pos[c_order], atol=1e-6)
+    np.testing.assert_allclose(np.asarray(dx.qacc), d.qacc, rtol=1e-4, atol=1e-3)
