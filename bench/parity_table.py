@@ -11,7 +11,8 @@ import sys
 
 
 def row(r: dict) -> str:
-    cells = [r['env_id'].replace('-singletask', '').replace('-v0', ''), f"{r.get('device', '?')} {r['dtype']}"]
+    impl = '' if r.get('impl', 'jax') == 'jax' else f" {r['impl']}"  # MJX-JAX unless said (MuJoCo Warp: 'warp')
+    cells = [r['env_id'].replace('-singletask', '').replace('-v0', ''), f"{r.get('device', '?')} {r['dtype']}{impl}"]
     res = r.get('reset')
     cells.append(f"{res['resets']}: {res['max_abs_z']:.2f} / {res['std_ratio_range'][0]:.2f}–"
                  f"{res['std_ratio_range'][1]:.2f}" if res else '–')
@@ -48,7 +49,8 @@ for path in sys.argv[1:]:
     for run in r.get('closed_loop') or []:  # one closed-loop run covers every task of the dataset
         policy = run['policy'].replace('OGBench ', '').replace(' from observations', '')
         for t in run['tasks']:
-            merged.setdefault(t['env_id'], {'env_id': t['env_id'], 'dtype': r['dtype'], 'device': r.get('device')})
+            merged.setdefault(t['env_id'], {'env_id': t['env_id'], 'dtype': r['dtype'], 'device': r.get('device'),
+                                            'impl': r.get('impl', 'jax')})
             merged[t['env_id']].setdefault('closed_loop_tasks', []).append(
                 {**t, 'policy': policy, 'episodes': run['episodes_per_task']})
 for env_id in sorted(merged):
