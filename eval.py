@@ -27,7 +27,9 @@ def main(argv=None) -> int:
     p.add_argument('--eval-workers', type=int, help='processes for the cpu backend (default: all cores)')
     p.add_argument('--eval-max-envs', type=int,
                    help="cpu backend: OGBench envs alive at once (default: the run's setting, else half the free memory)")
-    p.add_argument('--eval-mjx-impl', choices=['jax', 'warp'], help="default: the run's setting; " + "mjx backend: MJX-JAX in float64 (default) or MuJoCo Warp in float32 (pip install -e '.[warp]'; docs/parity.md)")
+    p.add_argument('--eval-mjx-impl', choices=['jax', 'warp'],
+                   help="mjx backend: MJX-JAX in float64 or MuJoCo Warp in float32 (pip install -e '.[warp]'; "
+                        "docs/parity.md); default: the run's setting")
     p.add_argument('--out-dir', help='where to write results (default: a new folder under RUN_DIR/eval/)')
     args = p.parse_args(argv)
 
@@ -42,8 +44,7 @@ def main(argv=None) -> int:
         if args.out_dir and os.path.exists(args.out_dir):
             raise ValueError(f'--out-dir {args.out_dir!r} exists; choose a new folder (nothing is overwritten)')
         result = sweep(args.run_dir, args.flow_steps, args.checkpoint, args.episodes, args.eval_backend,
-                       args.eval_workers, args.out_dir, args.eval_max_envs,
-                       args.eval_mjx_impl)
+                       args.eval_workers, args.out_dir, args.eval_max_envs, args.eval_mjx_impl)
     except (ValueError, CheckpointError) as e:
         return fail(e)
     print(format_table(result))
