@@ -31,6 +31,17 @@ def test_resolve_backend():
         make_backend('mjx', ['puzzle-3x3-play-singletask-task1-v0'], 1)
 
 
+def test_warp_backend_without_warp_lang_says_how_to_install_it():
+    import importlib.util
+
+    from vgfm_mjx.evaluation import make_backend
+
+    if importlib.util.find_spec('warp') is not None:
+        pytest.skip('warp-lang is installed here')
+    with pytest.raises(ValueError, match=r"warp-lang.*pip install -e '\.\[warp\]'"):
+        make_backend('mjx', ['cube-single-play-singletask-task2-v0'], 1, mjx_impl='warp')
+
+
 @pytest.fixture(scope='module')
 def cube_env():
     from envs.cube import CubeMjx
