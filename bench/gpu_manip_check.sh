@@ -77,6 +77,7 @@ ab() {  # name, env id, limit, patch: each variant in its own process (ours firs
 CL="--closed-loop 200 --oracle-noise ${CL_NOISE:-0.1 0.5} --workers 16"
 CL_ONLY="--resets 0 --states 0 $CL"  # argparse keeps the last value of a flag
 WARP="--impl warp --precision float32"
+WARP_BENCH="--backends mjx --mjx-impl warp --mjx-precision float32 --mjx-repeats 2"  # the first run builds Warp's kernels
 for part in ${PARTS:-bench_cube cube_single bench_ant antmaze cube_double scene}; do
   lim=T_$part
   case $part in
@@ -86,10 +87,10 @@ for part in ${PARTS:-bench_cube cube_single bench_ant antmaze cube_double scene}
     kin_cube) ab kin_cube cube-single-play-singletask-task2-v0 ${!lim:-150} kinematics ;;
     kin_scene) ab kin_scene scene-play-singletask-task2-v0 ${!lim:-200} kinematics ;;
     bench_cube) bench cube cube-single-play-singletask-task2-v0 ${!lim:-200} ;;
-    warp_cube) bench cube_warp cube-single-play-singletask-task2-v0 ${!lim:-200} "--backends mjx --mjx-impl warp --mjx-precision float32 --mjx-repeats 2" ;;
-    warp_scene) bench scene_warp scene-play-singletask-task2-v0 ${!lim:-300} "--backends mjx --mjx-impl warp --mjx-precision float32 --mjx-repeats 2" ;;
-    warp_ant) bench ant_warp antmaze-large-navigate-singletask-task1-v0 ${!lim:-200} "--backends mjx --mjx-impl warp --mjx-precision float32 --mjx-repeats 2" ;;
-    warp_humanoid) bench humanoid_warp humanoidmaze-medium-navigate-singletask-task1-v0 ${!lim:-250} "--backends mjx --mjx-impl warp --mjx-precision float32 --mjx-repeats 2" ;;
+    warp_cube) bench cube_warp cube-single-play-singletask-task2-v0 ${!lim:-200} "$WARP_BENCH" ;;
+    warp_scene) bench scene_warp scene-play-singletask-task2-v0 ${!lim:-300} "$WARP_BENCH" ;;
+    warp_ant) bench ant_warp antmaze-large-navigate-singletask-task1-v0 ${!lim:-200} "$WARP_BENCH" ;;
+    warp_humanoid) bench humanoid_warp humanoidmaze-medium-navigate-singletask-task1-v0 ${!lim:-250} "$WARP_BENCH" ;;
     warp_cl_cube_single) parity warp_cl_cube_single cube-single-play-singletask-task2-v0 ${!lim:-300} "$CL_ONLY $WARP" ;;
     warp_cl_cube_double) parity warp_cl_cube_double cube-double-play-singletask-task2-v0 ${!lim:-300} "$CL_ONLY $WARP" ;;
     warp_cl_scene) parity warp_cl_scene scene-play-singletask-task2-v0 ${!lim:-400} "$CL_ONLY $WARP" ;;

@@ -31,8 +31,8 @@ def resolve_backend(name: str, env_id: str) -> str:
 
 def make_backend(name: str, env_ids: list[str], episodes: int, workers: int | None = None,
                  max_envs: int | None = None, progress: bool = True, mjx_impl: str = 'jax'):
-    """workers and max_envs (OGBench envs alive at once) are the cpu backend's, mjx_impl ('jax' in float64,
-    'warp' in float32) the mjx backend's. Both show a progress bar of finished episodes unless `progress` is
+    """workers and max_envs (OGBench envs alive at once) are the cpu backend's, mjx_impl ('jax' or 'warp',
+    each in its default precision) the mjx backend's. Both show a progress bar of finished episodes unless `progress` is
     False."""
     name = resolve_backend(name, env_ids[0])
     if name == 'cpu':
@@ -41,8 +41,7 @@ def make_backend(name: str, env_ids: list[str], episodes: int, workers: int | No
         return CPUBackend(env_ids, episodes, workers=workers, max_envs=max_envs, progress=progress)
     from vgfm_mjx.evaluation.mjx import MJXBackend  # raises envs.registry.UnknownEnvError for ids without a port
 
-    return MJXBackend(env_ids, episodes, impl=mjx_impl, precision='float32' if mjx_impl == 'warp' else 'float64',
-                      progress=progress)
+    return MJXBackend(env_ids, episodes, impl=mjx_impl, progress=progress)
 
 
 def episode_seeds(member_seeds, episodes: int, eval_round: int) -> np.ndarray:

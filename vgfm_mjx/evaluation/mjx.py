@@ -29,12 +29,14 @@ class MJXBackend:
     name = 'mjx'
 
     def __init__(self, env_ids: list[str], episodes: int, impl: str = 'jax', max_steps: int | None = None,
-                 precision: str = 'float64', chunk_steps: int = 25, progress: bool = True, world_batch: int = 0):
+                 precision: str | None = None, chunk_steps: int = 25, progress: bool = True, world_batch: int = 0):
         """env_ids: one OGBench singletask id per member (one dataset); `max_steps` shortens the time limit
-        (tests only; results then differ from OGBench's protocol). `chunk_steps` control steps run per device
+        (tests only; results then differ from OGBench's protocol). `precision` defaults to the impl's: float64
+        for 'jax', float32 for 'warp' (the only one MuJoCo Warp has). `chunk_steps` control steps run per device
         call (see `_programs`). `world_batch` > 0 steps `run`'s worlds in groups of that size."""
         from envs import registry
 
+        precision = precision or ('float32' if impl == 'warp' else 'float64')
         if precision not in ('float32', 'float64'):
             raise ValueError(f"precision must be 'float32' or 'float64', got {precision!r}")
         if impl == 'warp' and precision != 'float32':
