@@ -44,4 +44,7 @@ def plane_capsule_c_frame(
     return wp.vec2(dist1, dist2), mat23f(pos1[0], pos1[1], pos1[2], pos2[0], pos2[1], pos2[2]), frame
 
 
+if not hasattr(_primitive, 'plane_capsule'):  # a private name: fail loudly if a mujoco-mjx update moves it
+    raise ImportError('mujoco_warp collision_primitive has no plane_capsule to patch; the patch was written for '
+                      'mujoco-mjx 3.17.0; install that version or port the patch (docs/parity.md, finding 28)')
 _primitive.plane_capsule = plane_capsule_c_frame
