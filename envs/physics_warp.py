@@ -20,6 +20,8 @@ from mujoco.mjx.third_party.mujoco_warp._src.collision_primitive_core import (
 from mujoco.mjx.third_party.mujoco_warp._src.math import normalize_with_norm
 from mujoco.mjx.third_party.mujoco_warp._src.types import MJ_MINVAL
 
+wp.config.log_level = wp.LOG_WARNING  # else Warp logs one line per kernel module it loads (dozens per run)
+
 
 @wp.func
 def plane_capsule_c_frame(
