@@ -234,9 +234,10 @@ def rollout_statistics(env, episodes: int, steps: int, seed: int, batch: int = 0
 
 def closed_loop_success(env_id: str, episodes: int, seed: int, workers: int | None = None,
                         noises: tuple[float, ...] | None = None, cpu_envs: int = CPU_ENVS,
-                        world_batch: int = 0, impl: str = 'jax', precision: str = 'float64') -> list[dict]:
-    """Part 4 with OGBench's plan oracle, every task of env_id's dataset, both backends, one result per noise
-    level. The MJX backend is built once; OGBench's side runs in chunks of at most `cpu_envs` environments
+                        world_batch: int = 0, impl: str = 'jax', precision: str = 'float64',
+                        tasks: tuple[int, ...] | None = None) -> list[dict]:
+    """Part 4 with OGBench's plan oracle, every task of env_id's dataset (or those numbered in `tasks`), both
+    backends, one result per noise level. The MJX backend is built once; OGBench's side runs in chunks of at most `cpu_envs` environments
     (one task's episodes at a time): an OGBench manipulation env holds about 230 MB, so the 1,000 episodes of
     five tasks at once would need 230 GB. `world_batch` > 0 steps the MJX worlds in groups of that size; `impl` and
     `precision` choose the MJX side's physics (MJXBackend)."""
@@ -248,16 +249,20 @@ def closed_loop_success(env_id: str, episodes: int, seed: int, workers: int | No
     if not env_id.startswith(('cube-', 'scene-')):
         raise NotImplementedError(f'--closed-loop drives OGBench manipulation plan oracles (cube, scene); {env_id} has none')
     base = env_id.replace(f'-task{registry.task_number(env_id)}', '') if registry.task_number(env_id) else env_id
-    env_ids = [base.replace('-singletask-', f'-singletask-task{t}-') for t in range(1, registry.NUM_TASKS + 1)]
-    seeds = episode_seeds(list(range(len(env_ids))), episodes, eval_round=seed)
+    tasks = tuple(range(1, registry.NUM_TASKS + 1)) if tasks is None else tuple(tasks)
+    if not tasks or not set(tasks) <= set(range(1, registry.NUM_TASKS + 1)):
+        raise ValueError(f'tasks must be numbers 1..{registry.NUM_TASKS}, got {tasks}')
+    env_ids = [base.replace('-singletask-', f'-singletask-task{t}-') for t in tasks]
+    # reset seeds by task number, so a task gets the same episodes whichever tasks run beside it
+    seeds = episode_seeds([t - 1 for t in tasks], episodes, eval_round=seed)
     mjx_backend = MJXBackend(env_ids, episodes, impl=impl, precision=precision, progress=False, world_batch=world_batch)
     env = mjx_backend.env
-    tasks = mjx_backend.task_index
-    goals = env.task_goal_xyzs[tasks]
+    task_index = mjx_backend.task_index
+    goals = env.task_goal_xyzs[task_index]
     if env_id.startswith('scene-'):
         oracle, name = SceneOraclePolicy, 'scene plan oracles, sequenced'
-        goals = {'xyzs': goals, 'buttons': env.task_goal_buttons[tasks], 'drawer': env.task_goal_drawer[tasks],
-                 'window': env.task_goal_window[tasks]}
+        goals = {'xyzs': goals, 'buttons': env.task_goal_buttons[task_index],
+                 'drawer': env.task_goal_drawer[task_index], 'window': env.task_goal_window[task_index]}
     else:
         oracle, name = CubeOraclePolicy, 'CubePlanOracle'
     chunks = [(m, e0, min(e0 + cpu_envs, episodes)) for m in range(len(env_ids)) for e0 in range(0, episodes, cpu_envs)]
@@ -328,6 +333,8 @@ def main(argv=None) -> int:
                    help='locomotion: distribution parity after STEPS steps of smoothed random torques (0: skip)')
     p.add_argument('--oracle-noise', type=float, nargs='+', default=[0.1],
                    help="plan-oracle noise levels for --closed-loop (OGBench's data collection: 0.1)")
+    p.add_argument('--tasks', type=int, nargs='+', metavar='K',
+                   help='--closed-loop: only these tasks of the dataset (default: all five)')
     p.add_argument('--workers', type=int, help='CPU reference workers for --closed-loop')
     p.add_argument('--cpu-envs', type=int, default=CPU_ENVS,
                    help='--closed-loop: OGBench envs alive at once on the CPU side (about 230 MB each)')
@@ -375,7 +382,8 @@ def _run(args) -> int:
     if args.closed_loop:
         out['closed_loop'] = closed_loop_success(args.env_id, args.closed_loop, args.seed, args.workers,
                                                  tuple(args.oracle_noise), cpu_envs=args.cpu_envs,
-                                                 world_batch=rollout_batch, impl=args.impl, precision=args.precision)
+                                                 world_batch=rollout_batch, impl=args.impl, precision=args.precision,
+                                                 tasks=args.tasks)
         for res in out['closed_loop']:
             print(f"closed loop ({res['policy']}, {args.closed_loop} episodes per task, seconds {res['seconds']}):")
             print(f"{'task':<40} {'cpu':>6} {'mjx':>6} {'z':>6} {'len cpu':>8} {'len mjx':>8} {'len z':>6}")

@@ -173,3 +173,16 @@ def test_host_policy_rollout_in_world_groups_equals_one_program(cube_env):
     for k in ('success', 'length'):
         np.testing.assert_array_equal(results[3][k], results[0][k])
     assert (results[0]['length'] == 2).all()
+
+
+def test_closed_loop_parity_rejects_bad_tasks_and_non_manipulation_ids():
+    """envs.parity --closed-loop --tasks: task numbers outside 1..5 and envs without plan oracles fail before
+    any backend is built."""
+    from envs.parity import closed_loop_success
+
+    with pytest.raises(ValueError, match='tasks must be numbers 1..5'):
+        closed_loop_success('cube-double-play-singletask-task2-v0', 2, 0, tasks=(2, 6))
+    with pytest.raises(ValueError, match='tasks must be numbers'):
+        closed_loop_success('cube-double-play-singletask-task2-v0', 2, 0, tasks=())
+    with pytest.raises(NotImplementedError, match='plan oracles'):
+        closed_loop_success('antmaze-large-navigate-singletask-task1-v0', 2, 0)
