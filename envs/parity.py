@@ -237,9 +237,9 @@ def closed_loop_success(env_id: str, episodes: int, seed: int, workers: int | No
                         world_batch: int = 0, impl: str = 'jax', precision: str = 'float64',
                         tasks: tuple[int, ...] | None = None) -> list[dict]:
     """Part 4 with OGBench's plan oracle, every task of env_id's dataset (or those numbered in `tasks`), both
-    backends, one result per noise level. The MJX backend is built once; OGBench's side runs in chunks of at most `cpu_envs` environments
-    (one task's episodes at a time): an OGBench manipulation env holds about 230 MB, so the 1,000 episodes of
-    five tasks at once would need 230 GB. `world_batch` > 0 steps the MJX worlds in groups of that size; `impl` and
+    backends, one result per noise level. The MJX backend is built once; OGBench's side runs in chunks of at
+    most `cpu_envs` environments (one task's episodes at a time): an OGBench manipulation env holds about
+    230 MB, so the 1,000 episodes of five tasks at once would need 230 GB. `world_batch` > 0 steps the MJX worlds in groups of that size; `impl` and
     `precision` choose the MJX side's physics (MJXBackend)."""
     from envs.oracles import NOISE, CubeOraclePolicy, SceneOraclePolicy
     from vgfm_mjx.evaluation import episode_seeds
@@ -249,11 +249,13 @@ def closed_loop_success(env_id: str, episodes: int, seed: int, workers: int | No
     if not env_id.startswith(('cube-', 'scene-')):
         raise NotImplementedError(f'--closed-loop drives OGBench manipulation plan oracles (cube, scene); {env_id} has none')
     base = env_id.replace(f'-task{registry.task_number(env_id)}', '') if registry.task_number(env_id) else env_id
-    tasks = tuple(range(1, registry.NUM_TASKS + 1)) if tasks is None else tuple(tasks)
-    if not tasks or not set(tasks) <= set(range(1, registry.NUM_TASKS + 1)):
+    all_tasks = tuple(range(1, registry.NUM_TASKS + 1))
+    tasks = all_tasks if tasks is None else tuple(tasks)
+    if not tasks or not set(tasks) <= set(all_tasks):
         raise ValueError(f'tasks must be numbers 1..{registry.NUM_TASKS}, got {tasks}')
     env_ids = [base.replace('-singletask-', f'-singletask-task{t}-') for t in tasks]
-    # reset seeds by task number, so a task gets the same episodes whichever tasks run beside it
+    # reset seeds by task number: a task starts from the same states whichever tasks run beside it (the oracle
+    # noise streams still depend on the set)
     seeds = episode_seeds([t - 1 for t in tasks], episodes, eval_round=seed)
     mjx_backend = MJXBackend(env_ids, episodes, impl=impl, precision=precision, progress=False, world_batch=world_batch)
     env = mjx_backend.env
