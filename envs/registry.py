@@ -54,6 +54,7 @@ class UnknownEnvError(ValueError):
 # the default evaluation backend ('auto'). cube-single has its parity (docs/parity.md, finding 27), but its mjx
 # sweep is 2.3x slower than the cpu backend on a 16-core H100 machine (docs/benchmarks.md, session 8), and
 # antmaze-large's mjx sweep is 1.7x faster but no goal-reaching policy exists to measure success parity.
+# cube-double task 4 fails closed-loop success parity with impl='jax' (finding 30).
 DEFAULT_READY: set[str] = set()
 
 
