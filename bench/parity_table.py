@@ -32,9 +32,12 @@ def row(r: dict) -> str:
     else:
         cells.append('–')
     loops = r.get('closed_loop_tasks') or []  # this task's rows of closed-loop runs (from any task's file)
-    cells.append('; '.join(f"{t['cpu_success']:.3f}/{t['mjx_success']:.3f} (z {t['z']:+.2f}); length "
-                           f"{t['cpu_mean_length']:.1f}/{t['mjx_mean_length']:.1f} (z {t['length_z']:+.2f}); "
-                           f"{t['episodes']} ep., {t['policy']}" for t in loops) or '–')
+
+    def success(t):  # success rates outside 2 standard errors (the acceptance) are marked
+        cell = f"{t['cpu_success']:.3f}/{t['mjx_success']:.3f} (z {t['z']:+.2f})"
+        return cell if t['within_2se'] else f'**{cell}: fails**'
+    cells.append('; '.join(f"{success(t)}; length {t['cpu_mean_length']:.1f}/{t['mjx_mean_length']:.1f} "
+                           f"(z {t['length_z']:+.2f}); {t['episodes']} ep., {t['policy']}" for t in loops) or '–')
     return '| ' + ' | '.join(cells) + ' |'
 
 

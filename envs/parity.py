@@ -239,8 +239,8 @@ def closed_loop_success(env_id: str, episodes: int, seed: int, workers: int | No
     """Part 4 with OGBench's plan oracle, every task of env_id's dataset (or those numbered in `tasks`), both
     backends, one result per noise level. The MJX backend is built once; OGBench's side runs in chunks of at
     most `cpu_envs` environments (one task's episodes at a time): an OGBench manipulation env holds about
-    230 MB, so the 1,000 episodes of five tasks at once would need 230 GB. `world_batch` > 0 steps the MJX worlds in groups of that size; `impl` and
-    `precision` choose the MJX side's physics (MJXBackend)."""
+    230 MB, so the 1,000 episodes of five tasks at once would need 230 GB. `world_batch` > 0 steps the MJX
+    worlds in groups of that size; `impl` and `precision` choose the MJX side's physics (MJXBackend)."""
     from envs.oracles import NOISE, CubeOraclePolicy, SceneOraclePolicy
     from vgfm_mjx.evaluation import episode_seeds
     from vgfm_mjx.evaluation.cpu import CPUBackend
