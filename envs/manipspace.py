@@ -17,7 +17,7 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
-from envs import physics
+from envs import model_edits, physics
 from envs.controllers import DiffIK, quat_mul, yaw_of_mat
 from envs.interface import EnvState, MjxEnv
 
@@ -26,7 +26,8 @@ XYZ_SCALE = 10.0
 GRIPPER_SCALE = 3.0
 ACTION_SCALE = np.array([0.05, 0.05, 0.05, 0.3, 1.0])  # OGBench's unnormalisation of the relative action
 
-# What the JAX backend (impl='jax') needs changed in OGBench's model. impl='warp' uses the model unchanged.
+# What the JAX backend (impl='jax') needs changed in OGBench's model (the first two are envs.model_edits, which
+# OGBench's CPU envs can take too). impl='warp' uses the model unchanged.
 MJX_MODEL_CHANGES = {
     'jax': (
         'every colliding cylinder (r, half-length h) becomes a box of half-sizes (r, r, h): MJX-JAX has no '
@@ -62,17 +63,7 @@ def prepare_model(model: mujoco.MjModel, impl: str) -> mujoco.MjModel:
         raise ValueError(f"impl must be one of {list(MJX_MODEL_CHANGES)}, got {impl!r}")
     m = copy.deepcopy(model)
     if impl == 'jax':
-        for g in range(m.ngeom):
-            collides = m.geom_contype[g] or m.geom_conaffinity[g]
-            if m.geom_type[g] == mujoco.mjtGeom.mjGEOM_CYLINDER and collides:
-                r, h = m.geom_size[g, 0], m.geom_size[g, 1]
-                m.geom_type[g] = mujoco.mjtGeom.mjGEOM_BOX
-                m.geom_size[g] = (r, r, h)
-                m.geom_rbound[g] = np.sqrt(2 * r * r + h * h)
-                m.geom_aabb[g] = (0, 0, 0, r, r, h)
-            elif m.geom_type[g] == mujoco.mjtGeom.mjGEOM_MESH and collides and 'robotiq' in m.body(m.geom_bodyid[g]).name:
-                m.geom_contype[g] = 0
-                m.geom_conaffinity[g] = 0
+        model_edits.apply(m)
     return m
 
 

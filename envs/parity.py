@@ -235,12 +235,15 @@ def rollout_statistics(env, episodes: int, steps: int, seed: int, batch: int = 0
 def closed_loop_success(env_id: str, episodes: int, seed: int, workers: int | None = None,
                         noises: tuple[float, ...] | None = None, cpu_envs: int = CPU_ENVS,
                         world_batch: int = 0, impl: str = 'jax', precision: str = 'float64',
-                        tasks: tuple[int, ...] | None = None) -> list[dict]:
+                        tasks: tuple[int, ...] | None = None, cpu_model_edits: tuple[str, ...] = ()) -> list[dict]:
     """Part 4 with OGBench's plan oracle, every task of env_id's dataset (or those numbered in `tasks`), both
     backends, one result per noise level. The MJX backend is built once; OGBench's side runs in chunks of at
     most `cpu_envs` environments (one task's episodes at a time): an OGBench manipulation env holds about
     230 MB, so the 1,000 episodes of five tasks at once would need 230 GB. `world_batch` > 0 steps the MJX
-    worlds in groups of that size; `impl` and `precision` choose the MJX side's physics (MJXBackend)."""
+    worlds in groups of that size; `impl` and `precision` choose the MJX side's physics (MJXBackend).
+    `cpu_model_edits` (envs.model_edits names) replaces the MJX side by OGBench's CPU env with those edits to
+    its model, driven by the same oracle noise streams as the reference: an ablation that measures what the
+    edits alone change, apart from MJX's colliders and solver; the rows then name that side 'edited'."""
     from envs.oracles import NOISE, CubeOraclePolicy, SceneOraclePolicy
     from vgfm_mjx.evaluation import episode_seeds
     from vgfm_mjx.evaluation.cpu import CPUBackend
@@ -269,11 +272,11 @@ def closed_loop_success(env_id: str, episodes: int, seed: int, workers: int | No
         oracle, name = CubeOraclePolicy, 'CubePlanOracle'
     chunks = [(m, e0, min(e0 + cpu_envs, episodes)) for m in range(len(env_ids)) for e0 in range(0, episodes, cpu_envs)]
 
-    def run_cpu(noise):
+    def run_cpu(noise, edits=()):
         merged = {'success': np.zeros((len(env_ids), episodes), np.float32),
                   'length': np.zeros((len(env_ids), episodes), np.int32)}
         for c, (m, e0, e1) in enumerate(chunks):
-            backend = CPUBackend([env_ids[m]], e1 - e0, workers=workers, max_envs=e1 - e0)
+            backend = CPUBackend([env_ids[m]], e1 - e0, workers=workers, max_envs=e1 - e0, model_edits=edits)
             try:
                 policy = oracle(env.reference, jax.tree.map(lambda g, m=m: g[m:m + 1], goals), e1 - e0, noise=noise,
                                 seed=seed + 1000 * (c + 1))
@@ -291,28 +294,37 @@ def closed_loop_success(env_id: str, episodes: int, seed: int, workers: int | No
         results['cpu'] = run_cpu(noise)
         times['cpu'] = round(time.perf_counter() - t0, 1)
         t0 = time.perf_counter()
-        policy = oracle(env.reference, goals, episodes, noise=noise, seed=seed + 1)
-        results['mjx'] = mjx_backend.run(policy, seeds, jax.random.PRNGKey(seed))
-        times['mjx'] = round(time.perf_counter() - t0, 1)
-        out.append({'policy': f'OGBench {name} from observations, noise {noise}',
-                    'episodes_per_task': episodes, 'tasks': _success_rows(env_ids, results, episodes),
-                    'seconds': times, 'cpu_envs_at_once': cpu_envs, 'mjx_impl': impl, 'mjx_precision': precision})
+        if cpu_model_edits:
+            side = 'edited'
+            results[side] = run_cpu(noise, tuple(cpu_model_edits))
+        else:
+            side = 'mjx'
+            policy = oracle(env.reference, goals, episodes, noise=noise, seed=seed + 1)
+            results[side] = mjx_backend.run(policy, seeds, jax.random.PRNGKey(seed))
+        times[side] = round(time.perf_counter() - t0, 1)
+        res = {'policy': f'OGBench {name} from observations, noise {noise}', 'sides': ['cpu', side],
+               'episodes_per_task': episodes, 'tasks': _success_rows(env_ids, results, episodes, side),
+               'seconds': times, 'cpu_envs_at_once': cpu_envs}
+        res.update({'cpu_model_edits': list(cpu_model_edits)} if cpu_model_edits else
+                   {'mjx_impl': impl, 'mjx_precision': precision})
+        out.append(res)
     return out
 
 
-def _success_rows(env_ids, results, episodes) -> list[dict]:
-    """Per task: both success rates, their difference in standard errors, and the mean episode lengths."""
+def _success_rows(env_ids, results, episodes, side='mjx') -> list[dict]:
+    """Per task: both success rates (OGBench's, 'cpu', and `side`'s), their difference in standard errors, and
+    the mean episode lengths."""
     rows = []
     for m, env_id_m in enumerate(env_ids):
-        sc, sm = results['cpu']['success'][m], results['mjx']['success'][m]
-        lc, lm = results['cpu']['length'][m].astype(float), results['mjx']['length'][m].astype(float)
+        sc, sm = results['cpu']['success'][m], results[side]['success'][m]
+        lc, lm = results['cpu']['length'][m].astype(float), results[side]['length'][m].astype(float)
         pc, pm = float(sc.mean()), float(sm.mean())
         se = float(np.sqrt(pc * (1 - pc) / episodes + pm * (1 - pm) / episodes))
         z = (pm - pc) / se if se > 0 else 0.0
         se_len = float(np.sqrt(lc.var(ddof=1) / episodes + lm.var(ddof=1) / episodes))
-        rows.append({'env_id': env_id_m, 'cpu_success': pc, 'mjx_success': pm, 'se_diff': se, 'z': float(z),
+        rows.append({'env_id': env_id_m, 'cpu_success': pc, f'{side}_success': pm, 'se_diff': se, 'z': float(z),
                      'within_2se': bool(abs(pm - pc) <= 2 * se) if se > 0 else pc == pm,
-                     'cpu_mean_length': float(lc.mean()), 'mjx_mean_length': float(lm.mean()),
+                     'cpu_mean_length': float(lc.mean()), f'{side}_mean_length': float(lm.mean()),
                      'length_z': float((lm.mean() - lc.mean()) / se_len) if se_len > 0 else 0.0})
     return rows
 
@@ -340,6 +352,9 @@ def main(argv=None) -> int:
     p.add_argument('--workers', type=int, help='CPU reference workers for --closed-loop')
     p.add_argument('--cpu-envs', type=int, default=CPU_ENVS,
                    help='--closed-loop: OGBench envs alive at once on the CPU side (about 230 MB each)')
+    p.add_argument('--cpu-model-edits', nargs='+', default=[], metavar='EDIT',
+                   help="--closed-loop ablation: compare OGBench's CPU env with itself under these edits of MJX-JAX's "
+                        '(envs.model_edits: cylinders_to_boxes gripper_meshes_off) instead of with MJX')
     p.add_argument('--seed', type=int, default=0)
     p.add_argument('--json', help='write the result here too')
     args = p.parse_args(argv)
@@ -385,13 +400,15 @@ def _run(args) -> int:
         out['closed_loop'] = closed_loop_success(args.env_id, args.closed_loop, args.seed, args.workers,
                                                  tuple(args.oracle_noise), cpu_envs=args.cpu_envs,
                                                  world_batch=rollout_batch, impl=args.impl, precision=args.precision,
-                                                 tasks=args.tasks)
+                                                 tasks=args.tasks, cpu_model_edits=tuple(args.cpu_model_edits))
         for res in out['closed_loop']:
-            print(f"closed loop ({res['policy']}, {args.closed_loop} episodes per task, seconds {res['seconds']}):")
-            print(f"{'task':<40} {'cpu':>6} {'mjx':>6} {'z':>6} {'len cpu':>8} {'len mjx':>8} {'len z':>6}")
+            b = res['sides'][1]
+            print(f"closed loop ({res['policy']}, {args.closed_loop} episodes per task, seconds {res['seconds']}"
+                  + (f", cpu vs cpu with {res['cpu_model_edits']}" if b == 'edited' else '') + '):')
+            print(f"{'task':<40} {'cpu':>6} {b:>6} {'z':>6} {'len cpu':>8} {'len ' + b:>8} {'len z':>6}")
             for r in res['tasks']:
-                print(f"{r['env_id']:<40} {r['cpu_success']:>6.3f} {r['mjx_success']:>6.3f} {r['z']:>6.2f} "
-                      f"{r['cpu_mean_length']:>8.1f} {r['mjx_mean_length']:>8.1f} {r['length_z']:>6.2f}", flush=True)
+                print(f"{r['env_id']:<40} {r['cpu_success']:>6.3f} {r[b + '_success']:>6.3f} {r['z']:>6.2f} "
+                      f"{r['cpu_mean_length']:>8.1f} {r[b + '_mean_length']:>8.1f} {r['length_z']:>6.2f}", flush=True)
     if args.json:
         with open(args.json, 'w') as f:
             json.dump(out, f)

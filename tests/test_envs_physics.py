@@ -7,6 +7,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 import ogbench
+import pytest
 from mujoco import mjx
 
 from envs import physics
@@ -263,3 +264,31 @@ def test_line_search_runs_only_for_worlds_still_solving():
                 physics._active_worlds.pop()
             assert int(out['n']) == n
     assert solver._linesearch is physics._linesearch_of_active_worlds
+
+
+def test_model_edits_persist_across_ogbench_resets_and_match_prepare_model():
+    """The CPU ablation (--cpu-model-edits) edits OGBench's compiled model in place after the first reset; later
+    seeded resets must keep the edits and give the same start as an unedited env (the edits touch no geometry the
+    reset samples)."""
+    from envs import model_edits
+
+    edited, plain = (ogbench.make_env_and_datasets('cube-double-play-singletask-task4-v0', env_only=True)
+                     for _ in range(2))
+    edited.reset(seed=0)
+    m = model_edits.apply(edited.unwrapped._model)
+    ob_edited, _ = edited.reset(seed=7)
+    ob_plain, _ = plain.reset(seed=7)
+    assert edited.unwrapped._model is m  # not recompiled
+    collides = (m.geom_contype | m.geom_conaffinity) > 0
+    assert not (collides & (m.geom_type == mujoco.mjtGeom.mjGEOM_CYLINDER)).any()
+    robotiq_mesh = np.array([m.geom_type[g] == mujoco.mjtGeom.mjGEOM_MESH and 'robotiq' in m.body(m.geom_bodyid[g]).name
+                             for g in range(m.ngeom)])
+    assert robotiq_mesh.any() and not (collides & robotiq_mesh).any()
+    pm = plain.unwrapped._model
+    assert (collides & robotiq_mesh).sum() == 0 < ((pm.geom_contype | pm.geom_conaffinity) > 0)[robotiq_mesh].sum()
+    ref = prepare_model(pm, 'jax')
+    for field in ('geom_type', 'geom_size', 'geom_contype', 'geom_conaffinity', 'geom_rbound', 'geom_aabb'):
+        np.testing.assert_array_equal(getattr(m, field), getattr(ref, field), err_msg=field)
+    np.testing.assert_array_equal(ob_edited, ob_plain)
+    with pytest.raises(ValueError, match='known'):
+        model_edits.apply(m, ('no_such_edit',))

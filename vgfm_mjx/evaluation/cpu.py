@@ -60,9 +60,10 @@ class CPUBackend:
     name = 'cpu'
 
     def __init__(self, env_ids: list[str], episodes: int, workers: int | None = None, max_envs: int | None = None,
-                 progress: bool = True):
+                 progress: bool = True, model_edits: tuple[str, ...] = ()):
         """env_ids: one OGBench singletask id per member. Each member gets min(episodes, max_envs // members)
-        envs (at least one); `max_envs` defaults to what half of the available memory holds."""
+        envs (at least one); `max_envs` defaults to what half of the available memory holds. `model_edits`
+        (envs.model_edits names) runs OGBench's envs with MJX-JAX's model edits: a diagnostic, not a reference."""
         self.num_members = len(env_ids)
         self.episodes = episodes
         self.progress = progress
@@ -79,7 +80,8 @@ class CPUBackend:
         self._conns, self._procs = [], []
         for shard in self._shards:
             parent, child = ctx.Pipe()
-            proc = ctx.Process(target=worker_main, args=(child, [flat[i] for i in shard]), daemon=True)
+            proc = ctx.Process(target=worker_main, args=(child, [flat[i] for i in shard], tuple(model_edits)),
+                               daemon=True)
             proc.start()
             self._conns.append(parent)
             self._procs.append(proc)

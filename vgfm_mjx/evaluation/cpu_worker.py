@@ -17,8 +17,10 @@ def make_ogbench_env(env_id: str):
     return ogbench.make_env_and_datasets(env_id, env_only=True)
 
 
-def worker_main(conn, env_ids: list[str]) -> None:
-    """Serve reset/step commands for `env_ids` over a pipe until 'close'."""
+def worker_main(conn, env_ids: list[str], model_edits: tuple[str, ...] = ()) -> None:
+    """Serve reset/step commands for `env_ids` over a pipe until 'close'. `model_edits` (names in
+    envs.model_edits, a diagnostic) are applied to each env's compiled model after its first reset; OGBench
+    compiles once, so later resets keep them."""
     import faulthandler
 
     import numpy as np
@@ -27,6 +29,12 @@ def worker_main(conn, env_ids: list[str]) -> None:
     os.environ.setdefault('MUJOCO_GL', 'egl')
     try:
         envs = [make_ogbench_env(e) for e in env_ids]
+        if model_edits:
+            from envs import model_edits as edits
+
+            for env in envs:
+                env.reset(seed=0)
+                edits.apply(env.unwrapped._model, model_edits)
         conn.send(('ready', [envs[0].spec.max_episode_steps] if envs else [0]))
     except Exception as e:  # report construction errors to the parent instead of hanging it
         conn.send(('error', f'{type(e).__name__}: {e}'))
