@@ -10,6 +10,15 @@ import json
 import sys
 
 
+def _jax_model(r: dict) -> str:
+    """Which MJX-JAX manipulation model a run used: files from before docs/parity.md finding 31 have no
+    'mjx_model_edits' and ran with the gripper's mesh links not colliding."""
+    if r.get('impl', 'jax') != 'jax' or not r['env_id'].startswith(('cube-', 'scene-')):
+        return ''
+    edits = r.get('mjx_model_edits', ['gripper_meshes_off'])
+    return ', gripper boxes' if 'gripper_meshes_to_boxes' in edits else ', gripper meshes off (before finding 31)'
+
+
 def row(r: dict) -> str:
     impl = '' if r.get('impl', 'jax') == 'jax' else f" {r['impl']}"  # MJX-JAX unless said (MuJoCo Warp: 'warp')
     cells = [r['env_id'].replace('-singletask', '').replace('-v0', ''), f"{r.get('device', '?')} {r['dtype']}{impl}"]
@@ -37,7 +46,7 @@ def row(r: dict) -> str:
         cell = f"{t['cpu_success']:.3f}/{t['mjx_success']:.3f} (z {t['z']:+.2f})"
         return cell if t['within_2se'] else f'**{cell}: fails**'
     cells.append('; '.join(f"{success(t)}; length {t['cpu_mean_length']:.1f}/{t['mjx_mean_length']:.1f} "
-                           f"(z {t['length_z']:+.2f}); {t['episodes']} ep., {t['policy']}" for t in loops) or '–')
+                           f"(z {t['length_z']:+.2f}); {t['episodes']} ep., {t['policy']}{t['model']}" for t in loops) or '–')
     return '| ' + ' | '.join(cells) + ' |'
 
 
@@ -55,6 +64,6 @@ for path in sys.argv[1:]:
             merged.setdefault(t['env_id'], {'env_id': t['env_id'], 'dtype': r['dtype'], 'device': r.get('device'),
                                             'impl': r.get('impl', 'jax')})
             merged[t['env_id']].setdefault('closed_loop_tasks', []).append(
-                {**t, 'policy': policy, 'episodes': run['episodes_per_task']})
+                {**t, 'policy': policy, 'episodes': run['episodes_per_task'], 'model': _jax_model(r)})
 for env_id in sorted(merged):
     print(row(merged[env_id]))

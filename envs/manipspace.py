@@ -34,9 +34,10 @@ MJX_MODEL_CHANGES = {
         'cylinder-mesh/cylinder-box collisions; the box keeps the axial extent and the flat ends. These are the '
         "UR5e wrist_3 'eef_collision' (all manipulation envs) and, in scene, the button rods and caps and the "
         'window-handle discs',
-        'the Robotiq 2F-85 mesh geoms (base_mount, base, drivers, couplers, spring links, followers) stop '
-        'colliding (contype = conaffinity = 0): convex-mesh collisions dominate MJX cost; the pads (boxes), which '
-        'hold the objects, keep colliding',
+        'the Robotiq 2F-85 mesh geoms (base_mount, base, drivers, couplers, spring links, followers) become the '
+        'bounding boxes of their vertices, colliding only with what lies outside the robot (convex-mesh '
+        'collisions dominate MJX cost; the pads are boxes already). Turning them off instead made cube-double '
+        'task 4 easier than in OGBench (docs/parity.md findings 30, 31)',
         'body pairs of fixtures (bodies that are static or move only on limited slide joints: scene\'s drawer, '
         'window and buttons) whose geoms cannot touch anywhere in their joint ranges (bounding spheres apart by '
         'more than the travel plus 5 cm) are excluded from collision detection: MJX-JAX has no broad phase, so '

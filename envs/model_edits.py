@@ -15,6 +15,7 @@ CYLINDERS_TO_BOXES = 'cylinders_to_boxes'
 GRIPPER_MESHES_OFF = 'gripper_meshes_off'
 GRIPPER_MESHES_TO_BOXES = 'gripper_meshes_to_boxes'
 EDITS = (CYLINDERS_TO_BOXES, GRIPPER_MESHES_OFF, GRIPPER_MESHES_TO_BOXES)
+JAX_EDITS = (CYLINDERS_TO_BOXES, GRIPPER_MESHES_TO_BOXES)  # what impl='jax' uses (envs.manipspace.MJX_MODEL_CHANGES)
 
 
 def _quat_rotate(q, v):
@@ -22,18 +23,22 @@ def _quat_rotate(q, v):
     return v + 2 * w * np.cross(u, v) + 2 * np.cross(u, np.cross(u, v))
 
 
-def apply(m: mujoco.MjModel, edits=(CYLINDERS_TO_BOXES, GRIPPER_MESHES_OFF)) -> mujoco.MjModel:
+def apply(m: mujoco.MjModel, edits=JAX_EDITS) -> mujoco.MjModel:
     """Edit m in place (and return it).
 
     cylinders_to_boxes: every colliding cylinder (r, half-length h) becomes a box of half-sizes (r, r, h) (MJX-JAX
-    has no cylinder-mesh/cylinder-box collisions). gripper_meshes_off: the Robotiq 2F-85's colliding mesh geoms
-    stop colliding (convex-mesh collisions dominate MJX's cost; the pads are boxes and keep colliding).
-    gripper_meshes_to_boxes: instead, each of those meshes becomes the bounding box of its vertices in the geom
-    frame (the mesh's principal frame), which contains the mesh's convex hull, the shape C MuJoCo collides. The
-    boxes collide only with geoms outside the robot that collided with the meshes (cubes, floor, scene fixtures):
+    has no cylinder-mesh/cylinder-box collisions).
+
+    gripper_meshes_to_boxes: convex-mesh collisions dominate MJX's cost, so each colliding mesh geom of the
+    Robotiq 2F-85 (the pads are boxes already) becomes the bounding box of its vertices in the geom frame (the
+    mesh's principal frame). The box contains the mesh's convex hull, the shape C MuJoCo collides. The boxes
+    collide only with the geoms outside the robot that collided with the meshes (cubes, floor, scene fixtures):
     boxes overlap where the hulls do not (driver and spring link, for one), and in OGBench's own rollouts the
-    meshes touch nothing of the robot (docs/parity.md finding 30). This is done with one contype bit no geom
-    uses: the boxes take it as their only contype (conaffinity 0), their partners add it to their conaffinity."""
+    meshes touch nothing of the robot (docs/parity.md finding 31). One contype bit that no geom uses does this:
+    the boxes take it as their only contype (conaffinity 0), and their partners add it to their conaffinity.
+
+    gripper_meshes_off (impl='jax' before finding 31, kept for the ablation): those meshes stop colliding at all,
+    which made cube-double task 4 far easier than in OGBench (finding 30)."""
     unknown = set(edits) - set(EDITS)
     if unknown:
         raise ValueError(f'unknown model edits {sorted(unknown)}; known: {list(EDITS)}')

@@ -31,7 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 from mujoco import mjx
 
-from envs import registry
+from envs import model_edits, registry
 
 CPU_ENVS = 100  # --closed-loop: OGBench envs alive at once (about 230 MB each for manipulation: 23 GB)
 
@@ -371,6 +371,8 @@ def _run(args) -> int:
     env.size_for_batch(max(1, args.resets, args.states, args.rollouts[0]))  # the largest batch stepped together
     out = {'env_id': args.env_id, 'impl': args.impl, 'platform': jax.default_backend(),
            'device': str(jax.devices()[0].device_kind), 'dtype': str(jnp.zeros(()).dtype)}
+    if args.env_id.startswith(('cube-', 'scene-')):  # which version of the JAX model (docs/parity.md finding 31)
+        out['mjx_model_edits'] = list(model_edits.JAX_EDITS) if args.impl == 'jax' else []
     if args.resets:
         t0 = time.perf_counter()
         out['reset'] = reset_statistics(env, args.resets, args.seed)

@@ -268,8 +268,8 @@ def test_line_search_runs_only_for_worlds_still_solving():
 
 def test_model_edits_persist_across_ogbench_resets_and_match_prepare_model():
     """The CPU ablation (--cpu-model-edits) edits OGBench's compiled model in place after the first reset; later
-    seeded resets must keep the edits and give the same start as an unedited env (the edits touch no geometry the
-    reset samples)."""
+    seeded resets must keep the edits and give the same start as an unedited env. The gripper boxes contain the
+    meshes' vertices and collide with the cubes and the floor but not with the robot."""
     from envs import model_edits
 
     edited, plain = (ogbench.make_env_and_datasets('cube-double-play-singletask-task4-v0', env_only=True)
@@ -279,16 +279,37 @@ def test_model_edits_persist_across_ogbench_resets_and_match_prepare_model():
     ob_edited, _ = edited.reset(seed=7)
     ob_plain, _ = plain.reset(seed=7)
     assert edited.unwrapped._model is m  # not recompiled
+    np.testing.assert_array_equal(ob_edited, ob_plain)
+    ref = prepare_model(plain.unwrapped._model, 'jax')
+    for field in ('geom_type', 'geom_size', 'geom_pos', 'geom_contype', 'geom_conaffinity', 'geom_rbound', 'geom_aabb'):
+        np.testing.assert_array_equal(getattr(m, field), getattr(ref, field), err_msg=field)
+
+    pm, pd = plain.unwrapped._model, plain.unwrapped._data
     collides = (m.geom_contype | m.geom_conaffinity) > 0
     assert not (collides & (m.geom_type == mujoco.mjtGeom.mjGEOM_CYLINDER)).any()
-    robotiq_mesh = np.array([m.geom_type[g] == mujoco.mjtGeom.mjGEOM_MESH and 'robotiq' in m.body(m.geom_bodyid[g]).name
-                             for g in range(m.ngeom)])
-    assert robotiq_mesh.any() and not (collides & robotiq_mesh).any()
-    pm = plain.unwrapped._model
-    assert (collides & robotiq_mesh).sum() == 0 < ((pm.geom_contype | pm.geom_conaffinity) > 0)[robotiq_mesh].sum()
-    ref = prepare_model(pm, 'jax')
-    for field in ('geom_type', 'geom_size', 'geom_contype', 'geom_conaffinity', 'geom_rbound', 'geom_aabb'):
-        np.testing.assert_array_equal(getattr(m, field), getattr(ref, field), err_msg=field)
-    np.testing.assert_array_equal(ob_edited, ob_plain)
+    boxed = [g for g in range(pm.ngeom) if pm.geom_type[g] == mujoco.mjtGeom.mjGEOM_MESH
+             and 'robotiq' in pm.body(pm.geom_bodyid[g]).name and (pm.geom_contype[g] or pm.geom_conaffinity[g])]
+    assert len(boxed) == 10 and (m.geom_type[boxed] == mujoco.mjtGeom.mjGEOM_BOX).all()
+    d = mujoco.MjData(m)
+    d.qpos[:], d.mocap_pos[:] = pd.qpos, pd.mocap_pos
+    mujoco.mj_forward(m, d)
+    for g in boxed:  # every mesh vertex, placed by OGBench's model, lies in its box, placed by the edited one
+        mesh = pm.geom_dataid[g]
+        vert = pm.mesh_vert[pm.mesh_vertadr[mesh]:pm.mesh_vertadr[mesh] + pm.mesh_vertnum[mesh]]
+        world = pd.geom_xpos[g] + vert @ pd.geom_xmat[g].reshape(3, 3).T
+        local = (world - d.geom_xpos[g]) @ d.geom_xmat[g].reshape(3, 3)
+        assert (np.abs(local) <= m.geom_size[g] + 1e-7).all(), (np.abs(local) - m.geom_size[g]).max()
+
+    def pairs_with(g):
+        return {m.body(m.geom_bodyid[o]).name for o in range(m.ngeom)
+                if (m.geom_contype[g] & m.geom_conaffinity[o]) or (m.geom_contype[o] & m.geom_conaffinity[g])}
+
+    assert pairs_with(boxed[0]) == {'world', 'object_0', 'object_1'}  # the floor and the cubes, not the robot
+    def bit_filter(model):
+        ct, ca = model.geom_contype[:, None], model.geom_conaffinity[None, :]
+        return ((ct & ca) | (ct.T & ca.T)) > 0
+
+    others = np.setdiff1d(np.arange(m.ngeom), boxed)  # every pair without a box collides as in OGBench
+    np.testing.assert_array_equal(bit_filter(m)[np.ix_(others, others)], bit_filter(pm)[np.ix_(others, others)])
     with pytest.raises(ValueError, match='known'):
         model_edits.apply(m, ('no_such_edit',))
