@@ -52,9 +52,9 @@ class UnknownEnvError(ValueError):
 
 # Ports with measured closed-loop success parity whose GPU sweep beats the lockstep cpu backend; only these are
 # the default evaluation backend ('auto'). cube-single has its parity (docs/parity.md, finding 27), but its mjx
-# sweep is 2.3x slower than the cpu backend on a 16-core H100 machine (docs/benchmarks.md, session 8), and
-# antmaze-large's mjx sweep is 1.7x faster but no goal-reaching policy exists to measure success parity.
-# cube-double task 4 fails closed-loop success parity with impl='jax' (finding 30).
+# sweep is 2.3x slower than the cpu backend on a 16-core H100 machine (docs/benchmarks.md, session 8). For
+# locomotion no goal-reaching policy exists to measure success parity; there MJX-JAX is 1.7x faster than the cpu
+# backend and MuJoCo Warp (the optional `warp` extra, --eval-mjx-impl warp) 9-11x (session 12).
 DEFAULT_READY: set[str] = set()
 
 
