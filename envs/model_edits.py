@@ -18,11 +18,6 @@ EDITS = (CYLINDERS_TO_BOXES, GRIPPER_MESHES_OFF, GRIPPER_MESHES_TO_BOXES)
 JAX_EDITS = (CYLINDERS_TO_BOXES, GRIPPER_MESHES_TO_BOXES)  # what impl='jax' uses (envs.manipspace.MJX_MODEL_CHANGES)
 
 
-def _quat_rotate(q, v):
-    w, u = q[0], q[1:]
-    return v + 2 * w * np.cross(u, v) + 2 * np.cross(u, np.cross(u, v))
-
-
 def apply(m: mujoco.MjModel, edits=JAX_EDITS) -> mujoco.MjModel:
     """Edit m in place (and return it).
 
@@ -65,7 +60,9 @@ def apply(m: mujoco.MjModel, edits=JAX_EDITS) -> mujoco.MjModel:
                 center, half = (lo + hi) / 2, (hi - lo) / 2
                 m.geom_type[g] = mujoco.mjtGeom.mjGEOM_BOX
                 m.geom_dataid[g] = -1
-                m.geom_pos[g] += _quat_rotate(m.geom_quat[g], center)
+                offset = np.zeros(3)
+                mujoco.mju_rotVecQuat(offset, center, m.geom_quat[g])
+                m.geom_pos[g] += offset
                 m.geom_sameframe[g] = mujoco.mjtSameFrame.mjSAMEFRAME_NONE  # else kinematics ignores geom_pos
                 m.geom_size[g] = half
                 m.geom_rbound[g] = np.linalg.norm(half)

@@ -353,8 +353,8 @@ def main(argv=None) -> int:
     p.add_argument('--cpu-envs', type=int, default=CPU_ENVS,
                    help='--closed-loop: OGBench envs alive at once on the CPU side (about 230 MB each)')
     p.add_argument('--cpu-model-edits', nargs='+', default=[], metavar='EDIT',
-                   help="--closed-loop ablation: compare OGBench's CPU env with itself under these edits of MJX-JAX's "
-                        '(envs.model_edits: cylinders_to_boxes gripper_meshes_off) instead of with MJX')
+                   help="--closed-loop ablation: compare OGBench's CPU env with itself under these model edits "
+                        f"(envs.model_edits: {' '.join(model_edits.EDITS)}) instead of with MJX")
     p.add_argument('--seed', type=int, default=0)
     p.add_argument('--json', help='write the result here too')
     args = p.parse_args(argv)

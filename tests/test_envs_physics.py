@@ -305,6 +305,7 @@ def test_model_edits_persist_across_ogbench_resets_and_match_prepare_model():
                 if (m.geom_contype[g] & m.geom_conaffinity[o]) or (m.geom_contype[o] & m.geom_conaffinity[g])}
 
     assert pairs_with(boxed[0]) == {'world', 'object_0', 'object_1'}  # the floor and the cubes, not the robot
+
     def bit_filter(model):
         ct, ca = model.geom_contype[:, None], model.geom_conaffinity[None, :]
         return ((ct & ca) | (ct.T & ca.T)) > 0
