@@ -26,6 +26,7 @@
 #   PARTS="bench_cube cube_single" T_bench_cube=240 bash bench/gpu_manip_check.sh
 # BUDGET_S caps the parts' limits so that the whole script ends within it (later parts get what is left).
 # BENCH_BACKENDS (default "sequential mjx cpu", the cheap baseline first) picks the backends the bench parts time;
+# WARP_BACKENDS (default mjx) does the same for the warp_* bench parts (e.g. "sequential mjx": the baseline in the same call).
 # BENCH_SEEDS (default 8) shrinks their sweep (the CPU backend's time then scales with the episodes). Logs and JSON under $OUT.
 set -o pipefail
 [ -d /tmp/site/ogbench ] || python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade \
@@ -82,7 +83,7 @@ ab() {  # name, env id, limit, patch: each variant in its own process (ours firs
 CL="--closed-loop 200 --oracle-noise ${CL_NOISE:-0.1 0.5} --workers 16"
 CL_ONLY="--resets 0 --states 0 $CL"  # argparse keeps the last value of a flag
 WARP="--impl warp --precision float32"
-WARP_BENCH="--backends mjx --mjx-impl warp --mjx-precision float32 --mjx-repeats 2"  # the first run builds Warp's kernels
+WARP_BENCH="--backends ${WARP_BACKENDS:-mjx} --mjx-impl warp --mjx-precision float32 --mjx-repeats 2"  # the first run builds Warp's kernels
 for part in ${PARTS:-bench_cube cube_single bench_ant antmaze cube_double scene}; do
   lim=T_$part
   case $part in
