@@ -44,6 +44,12 @@ if [ ! -d /tmp/site/warp ] && [ -f $HOME/warp/SHA256 ] && [ "$(ls $HOME/warp/par
     && python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target /tmp/site "$HOME/warp/$(cat $HOME/warp/NAME)" \
     && echo "warp-lang installed from $HOME/warp"
 fi
+# Warp compiles a model's kernels on their first launch (cube-single: about 250 s on an H100) and caches them on
+# disk. WARP_CACHE_PATH keeps that cache in one place: SAVE_WARP_CACHE=1 tars it into $OUT/warp_cache.tgz at the
+# end, and a tarball carried in .warpcache/ (git-ignored) is unpacked first, so a fresh machine skips the builds.
+export WARP_CACHE_PATH=$HOME/warpcache
+for f in .warpcache/*.tgz; do [ -f "$f" ] && mkdir -p $WARP_CACHE_PATH && tar xzf "$f" -C $WARP_CACHE_PATH \
+  && echo "Warp kernel cache unpacked from $f"; done
 export PYTHONPATH=$PWD:/tmp/site MUJOCO_GL=disable PYTHONUNBUFFERED=1  # no EGL on the GPU image; nothing renders
 nvidia-smi --query-gpu=name,driver_version --format=csv,noheader | tee $OUT/device.txt
 cap() {  # a part's limit, cut to what is left of BUDGET_S (seconds for the whole script) when that is set
@@ -51,18 +57,19 @@ cap() {  # a part's limit, cut to what is left of BUDGET_S (seconds for the whol
   [ $left -lt $t ] && t=$left; echo $t
 }
 # drops the noise of JAX, MuJoCo Warp's start-up banner and kernel loads, but never a traceback's lines
+modules() { tee >(grep -E "^Module .* took" > $OUT/warp_modules_$1.log); }  # Warp's per-module load/compile times
 quiet() { grep -v -E "^Failed to import (warp|mujoco_warp)|[Ww]arn|^Warp [0-9.]+ initialized|^   (CUDA|Devices|Kernel cache)|^     (\"c|/)|^Module .* (took|load)|slow_operation|\*\*\*\*|Very slow compile|^$"; }
 bench() {  # name, env id, limit, extra args
   local lim=$(cap $3); [ $lim -lt 30 ] && { echo "== $1 skipped ($lim s left of BUDGET_S)"; return; }
   timeout $lim python3 bench/eval_throughput.py --env $2 --seeds ${BENCH_SEEDS:-8} --episodes 50 --flow-steps 1 2 5 10 \
     --backends ${BENCH_BACKENDS:-sequential mjx cpu} --sequential-episodes 8 $4 --json $OUT/eval_throughput_$1.jsonl 2>&1 \
-    | tr '\r' '\n' | quiet > $OUT/eval_throughput_$1.log
+    | tr '\r' '\n' | modules $1 | quiet > $OUT/eval_throughput_$1.log
   echo "== $1 (rc $?)"; tail -5 $OUT/eval_throughput_$1.log
 }
 parity() {  # name, env id, limit, extra args
   local lim=$(cap $3); [ $lim -lt 30 ] && { echo "== $1 skipped ($lim s left of BUDGET_S)"; return; }
   timeout $lim python3 -m envs.parity $2 --resets 200 --states 128 --horizon 10 $4 \
-    --json $OUT/parity_$1.json 2>&1 | quiet > $OUT/parity_$1.log
+    --json $OUT/parity_$1.json 2>&1 | tr '\r' '\n' | modules $1 | quiet > $OUT/parity_$1.log
   echo "== $1 (rc $?)"; grep -E "^(reset|one step)" $OUT/parity_$1.log | cut -c1-400
   grep -A7 -E "^(closed loop|rollouts)" $OUT/parity_$1.log
 }
@@ -80,7 +87,7 @@ ab() {  # name, env id, limit, patch: each variant in its own process (ours firs
   [ -d /tmp/trace_$1 ] && python3 bench/trace_summary.py /tmp/trace_$1 --top 40 > $OUT/trace_$1.txt 2>&1 \
     && head -12 $OUT/trace_$1.txt | cut -c1-150
 }
-CL="--closed-loop 200 --oracle-noise ${CL_NOISE:-0.1 0.5} --workers 16"
+CL="--closed-loop 200 --oracle-noise ${CL_NOISE:-0.1 0.5} --workers 16 --cpu-envs 200"  # 200 x 230 MB fits the 128 GB host
 CL_ONLY="--resets 0 --states 0 $CL"  # argparse keeps the last value of a flag
 WARP="--impl warp --precision float32"
 WARP_BENCH="--backends ${WARP_BACKENDS:-mjx} --mjx-impl warp --mjx-precision float32 --mjx-repeats 2"  # the first run builds Warp's kernels
@@ -115,3 +122,6 @@ for part in ${PARTS:-bench_cube cube_single bench_ant antmaze cube_double scene}
     soccer) parity soccer antsoccer-arena-navigate-singletask-task4-v0 ${!lim:-100} "--horizon 20 --rollouts 400 100" ;;
   esac
 done
+if [ -n "${SAVE_WARP_CACHE:-}" ] && [ -d $WARP_CACHE_PATH ]; then
+  tar czf $OUT/warp_cache.tgz -C $WARP_CACHE_PATH . && echo "Warp kernel cache: $(du -h $OUT/warp_cache.tgz | cut -f1)"
+fi

@@ -260,7 +260,13 @@ def closed_loop_success(env_id: str, episodes: int, seed: int, workers: int | No
     # reset seeds by task number: a task starts from the same states whichever tasks run beside it (the oracle
     # noise streams still depend on the set)
     seeds = episode_seeds([t - 1 for t in tasks], episodes, eval_round=seed)
+    t_start = time.perf_counter()
+
+    def phase(msg):  # where a run's time goes, on stderr as it goes: a run cut off by a time limit still tells
+        print(f'[closed loop {time.perf_counter() - t_start:7.1f} s] {msg}', file=sys.stderr, flush=True)
+
     mjx_backend = MJXBackend(env_ids, episodes, impl=impl, precision=precision, progress=False, world_batch=world_batch)
+    phase(f'MJX backend built ({impl}, {len(env_ids)} tasks x {episodes} episodes)')
     env = mjx_backend.env
     task_index = mjx_backend.task_index
     goals = env.task_goal_xyzs[task_index]
@@ -276,13 +282,17 @@ def closed_loop_success(env_id: str, episodes: int, seed: int, workers: int | No
         merged = {'success': np.zeros((len(env_ids), episodes), np.float32),
                   'length': np.zeros((len(env_ids), episodes), np.int32)}
         for c, (m, e0, e1) in enumerate(chunks):
+            t0 = time.perf_counter()
             backend = CPUBackend([env_ids[m]], e1 - e0, workers=workers, max_envs=e1 - e0, model_edits=edits)
+            t1 = time.perf_counter()
             try:
                 policy = oracle(env.reference, jax.tree.map(lambda g, m=m: g[m:m + 1], goals), e1 - e0, noise=noise,
                                 seed=seed + 1000 * (c + 1))
                 res = backend.run(policy, seeds[m:m + 1, e0:e1], jax.random.PRNGKey(seed))
             finally:
                 backend.close()
+            phase(f'OGBench chunk {c + 1}/{len(chunks)} (task {tasks[m]}, episodes {e0}-{e1 - 1}{", edited" if edits else ""}): '
+                  f'{t1 - t0:.1f} s to build {e1 - e0} envs, {time.perf_counter() - t1:.1f} s to run')
             for k in merged:
                 merged[k][m, e0:e1] = res[k][0]
         return merged
@@ -302,6 +312,7 @@ def closed_loop_success(env_id: str, episodes: int, seed: int, workers: int | No
             policy = oracle(env.reference, goals, episodes, noise=noise, seed=seed + 1)
             results[side] = mjx_backend.run(policy, seeds, jax.random.PRNGKey(seed))
         times[side] = round(time.perf_counter() - t0, 1)
+        phase(f'{side} side done, noise {noise}: {times[side]} s')
         res = {'policy': f'OGBench {name} from observations, noise {noise}', 'sides': ['cpu', side],
                'episodes_per_task': episodes, 'tasks': _success_rows(env_ids, results, episodes, side),
                'seconds': times, 'cpu_envs_at_once': cpu_envs}
