@@ -303,6 +303,7 @@ def closed_loop_success(env_id: str, episodes: int, seed: int, workers: int | No
         t0 = time.perf_counter()
         results['cpu'] = run_cpu(noise)
         times['cpu'] = round(time.perf_counter() - t0, 1)
+        phase(f'cpu side done, noise {noise}: {times["cpu"]} s')
         t0 = time.perf_counter()
         if cpu_model_edits:
             side = 'edited'
