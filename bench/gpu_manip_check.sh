@@ -20,6 +20,9 @@
 #   warp_cube, warp_scene, warp_ant, warp_humanoid  the bench_* sweep with MJX impl='warp' (MuJoCo Warp,
 #                 float32, OGBench's model unchanged but for MJX_MODEL_CHANGES['warp'])
 #   warp_cl_cube_single, warp_cl_cube_double, warp_cl_scene  the cl_* parts with the MJX side in MuJoCo Warp
+#   prof_ant, prof_ant_small, prof_humanoid, prof_cube  bench/warp_profile.py on Warp (1,600 worlds, 50 control steps):
+#                 time per step, Newton iterations, contacts and constraint rows used, and the kernel trace's summary
+#                 (trace_prof_*.txt); prof_ant_small with smaller contact/constraint buffers; PROF_ARGS adds flags
 #   warp_parity   envs.parity cube-single with impl='warp' (needs warp-lang: see the MuJoCo Warp lines below)
 #   kin_cube, kin_scene  bench/physics_ab.py --patch kinematics at 1600 worlds: MJX's fused forward kinematics
 #                 against ours with barriers between tree levels (docs/parity.md finding 24), and the trace
@@ -87,6 +90,14 @@ ab() {  # name, env id, limit, patch: each variant in its own process (ours firs
   [ -d /tmp/trace_$1 ] && python3 bench/trace_summary.py /tmp/trace_$1 --top 40 > $OUT/trace_$1.txt 2>&1 \
     && head -12 $OUT/trace_$1.txt | cut -c1-150
 }
+warp_prof() {  # name, env id, limit, extra args: bench/warp_profile.py with a kernel trace, and its summary
+  local lim=$(cap $3); [ $lim -lt 30 ] && { echo "== $1 skipped ($lim s left of BUDGET_S)"; return; }
+  timeout $lim python3 bench/warp_profile.py $2 --worlds ${PROF_WORLDS:-1600} --steps ${PROF_STEPS:-50} --trace /tmp/trace_$1 \
+    $4 ${PROF_ARGS:-} --json $OUT/warp_profile.jsonl 2>&1 | tr '\r' '\n' | modules $1 | quiet > $OUT/warp_profile_$1.log
+  echo "== $1 (rc $?)"; grep -v '^{' $OUT/warp_profile_$1.log | tail -1 | cut -c1-500
+  [ -d /tmp/trace_$1 ] && python3 bench/trace_summary.py /tmp/trace_$1 --top 40 > $OUT/trace_$1.txt 2>&1 \
+    && head -15 $OUT/trace_$1.txt | cut -c1-150
+}
 CL="--closed-loop 200 --oracle-noise ${CL_NOISE:-0.1 0.5} --workers 16 --cpu-envs 200"  # 200 x 230 MB fits the 128 GB host
 CL_ONLY="--resets 0 --states 0 $CL"  # argparse keeps the last value of a flag
 WARP="--impl warp --precision float32"
@@ -107,6 +118,11 @@ for part in ${PARTS:-bench_cube cube_single bench_ant antmaze cube_double scene}
     warp_cl_cube_single) parity warp_cl_cube_single cube-single-play-singletask-task2-v0 ${!lim:-300} "$CL_ONLY $WARP" ;;
     warp_cl_cube_double) parity warp_cl_cube_double cube-double-play-singletask-task2-v0 ${!lim:-300} "$CL_ONLY $WARP" ;;
     warp_cl_scene) parity warp_cl_scene scene-play-singletask-task2-v0 ${!lim:-400} "$CL_ONLY $WARP" ;;
+    prof_ant) warp_prof prof_ant antmaze-large-navigate-singletask-task1-v0 ${!lim:-200} ;;
+    prof_ant_small) warp_prof prof_ant_small antmaze-large-navigate-singletask-task1-v0 ${!lim:-200} \
+      "--contacts-per-world 16 --constraints-per-world 64" ;;
+    prof_humanoid) warp_prof prof_humanoid humanoidmaze-medium-navigate-singletask-task1-v0 ${!lim:-200} ;;
+    prof_cube) warp_prof prof_cube cube-single-play-singletask-task2-v0 ${!lim:-350} ;;
     warp_parity) parity cube_single_warp cube-single-play-singletask-task2-v0 ${!lim:-150} "$WARP" ;;
     bench_scene) bench scene scene-play-singletask-task2-v0 ${!lim:-400} ;;
     bench_ant) bench ant antmaze-large-navigate-singletask-task1-v0 ${!lim:-150} ;;
