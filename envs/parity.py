@@ -279,22 +279,32 @@ def closed_loop_success(env_id: str, episodes: int, seed: int, workers: int | No
     chunks = [(m, e0, min(e0 + cpu_envs, episodes)) for m in range(len(env_ids)) for e0 in range(0, episodes, cpu_envs)]
 
     def run_cpu(noise, edits=()):
+        """OGBench's side, chunk by chunk. A task's chunks of one size share one backend: building an OGBench
+        manipulation env takes about a second of a CPU core, which dominated the run when every chunk built its
+        own. A reused env starts each episode from its own seed as a fresh one does (CPUBackend's docstring)."""
         merged = {'success': np.zeros((len(env_ids), episodes), np.float32),
                   'length': np.zeros((len(env_ids), episodes), np.int32)}
-        for c, (m, e0, e1) in enumerate(chunks):
-            t0 = time.perf_counter()
-            backend = CPUBackend([env_ids[m]], e1 - e0, workers=workers, max_envs=e1 - e0, model_edits=edits)
-            t1 = time.perf_counter()
-            try:
+        backend, built_for = None, None
+        try:
+            for c, (m, e0, e1) in enumerate(chunks):
+                t0 = time.perf_counter()
+                if built_for != (m, e1 - e0):
+                    if backend is not None:
+                        backend.close()
+                    backend, built_for = None, None
+                    backend = CPUBackend([env_ids[m]], e1 - e0, workers=workers, max_envs=e1 - e0, model_edits=edits)
+                    built_for = (m, e1 - e0)
+                t1 = time.perf_counter()
                 policy = oracle(env.reference, jax.tree.map(lambda g, m=m: g[m:m + 1], goals), e1 - e0, noise=noise,
                                 seed=seed + 1000 * (c + 1))
                 res = backend.run(policy, seeds[m:m + 1, e0:e1], jax.random.PRNGKey(seed))
-            finally:
+                phase(f'OGBench chunk {c + 1}/{len(chunks)} (task {tasks[m]}, episodes {e0}-{e1 - 1}'
+                      f'{", edited" if edits else ""}): {t1 - t0:.1f} s to build envs, {time.perf_counter() - t1:.1f} s to run')
+                for k in merged:
+                    merged[k][m, e0:e1] = res[k][0]
+        finally:
+            if backend is not None:
                 backend.close()
-            phase(f'OGBench chunk {c + 1}/{len(chunks)} (task {tasks[m]}, episodes {e0}-{e1 - 1}{", edited" if edits else ""}): '
-                  f'{t1 - t0:.1f} s to build {e1 - e0} envs, {time.perf_counter() - t1:.1f} s to run')
-            for k in merged:
-                merged[k][m, e0:e1] = res[k][0]
         return merged
 
     out = []
