@@ -83,6 +83,7 @@ class CPUBackend:
             proc = ctx.Process(target=worker_main, args=(child, [flat[i] for i in shard], tuple(model_edits)),
                                daemon=True)
             proc.start()
+            child.close()  # the worker holds its own end; with ours closed, a worker that dies gives EOFError, not a hang
             self._conns.append(parent)
             self._procs.append(proc)
         limits = []
