@@ -62,6 +62,10 @@ cap() {  # a part's limit, cut to what is left of BUDGET_S (seconds for the whol
 # drops the noise of JAX, MuJoCo Warp's start-up banner and kernel loads, but never a traceback's lines
 modules() { tee >(grep -E "^Module .* took" > $OUT/warp_modules_$1.log); }  # Warp's per-module load/compile times
 quiet() { grep -v -E "^Failed to import (warp|mujoco_warp)|[Ww]arn|^Warp [0-9.]+ initialized|^   (CUDA|Devices|Kernel cache)|^     (\"c|/)|^Module .* (took|load)|slow_operation|\*\*\*\*|Very slow compile|^$"; }
+trace_tail() {  # name: the kernel summary of /tmp/trace_<name>, if a part recorded one, into $OUT and its head here
+  [ -d /tmp/trace_$1 ] && python3 bench/trace_summary.py /tmp/trace_$1 --top 40 > $OUT/trace_$1.txt 2>&1 \
+    && head -12 $OUT/trace_$1.txt | cut -c1-150
+}
 bench() {  # name, env id, limit, extra args
   local lim=$(cap $3); [ $lim -lt 30 ] && { echo "== $1 skipped ($lim s left of BUDGET_S)"; return; }
   timeout $lim python3 bench/eval_throughput.py --env $2 --seeds ${BENCH_SEEDS:-8} --episodes 50 --flow-steps 1 2 5 10 \
@@ -87,16 +91,14 @@ ab() {  # name, env id, limit, patch: each variant in its own process (ours firs
   tail -5 $OUT/physics_ab_$1.log
   [ -f /tmp/obs_$1_ours.npy ] && [ -f /tmp/obs_$1_mjx.npy ] \
     && python3 bench/physics_ab.py --compare /tmp/obs_$1_ours.npy /tmp/obs_$1_mjx.npy | tee -a $OUT/physics_ab_$1.log
-  [ -d /tmp/trace_$1 ] && python3 bench/trace_summary.py /tmp/trace_$1 --top 40 > $OUT/trace_$1.txt 2>&1 \
-    && head -12 $OUT/trace_$1.txt | cut -c1-150
+  trace_tail $1
 }
 warp_prof() {  # name, env id, limit, extra args: bench/warp_profile.py with a kernel trace, and its summary
   local lim=$(cap $3); [ $lim -lt 30 ] && { echo "== $1 skipped ($lim s left of BUDGET_S)"; return; }
   timeout $lim python3 bench/warp_profile.py $2 --worlds ${PROF_WORLDS:-1600} --steps ${PROF_STEPS:-50} --trace /tmp/trace_$1 \
     $4 ${PROF_ARGS:-} --json $OUT/warp_profile.jsonl 2>&1 | tr '\r' '\n' | modules $1 | quiet > $OUT/warp_profile_$1.log
   echo "== $1 (rc $?)"; grep -v '^{' $OUT/warp_profile_$1.log | tail -1 | cut -c1-500
-  [ -d /tmp/trace_$1 ] && python3 bench/trace_summary.py /tmp/trace_$1 --top 40 > $OUT/trace_$1.txt 2>&1 \
-    && head -15 $OUT/trace_$1.txt | cut -c1-150
+  trace_tail $1
 }
 CL="--closed-loop 200 --oracle-noise ${CL_NOISE:-0.1 0.5} --workers 16 --cpu-envs 200"  # 200 x 230 MB fits the 128 GB host
 CL_ONLY="--resets 0 --states 0 $CL"  # argparse keeps the last value of a flag

@@ -291,7 +291,7 @@ def closed_loop_success(env_id: str, episodes: int, seed: int, workers: int | No
                 if built_for != (m, e1 - e0):
                     if backend is not None:
                         backend.close()
-                    backend, built_for = None, None
+                        backend = None  # the finally below must not close it again if the next build fails
                     backend = CPUBackend([env_ids[m]], e1 - e0, workers=workers, max_envs=e1 - e0, model_edits=edits)
                     built_for = (m, e1 - e0)
                 t1 = time.perf_counter()
