@@ -8,13 +8,18 @@ never touch, is MJX-only (C MuJoCo's broad phase never pairs them) and lives in 
 
 from __future__ import annotations
 
+import hashlib
+
 import mujoco
 import numpy as np
 
 CYLINDERS_TO_BOXES = 'cylinders_to_boxes'
 GRIPPER_MESHES_OFF = 'gripper_meshes_off'
 GRIPPER_MESHES_TO_BOXES = 'gripper_meshes_to_boxes'
-EDITS = (CYLINDERS_TO_BOXES, GRIPPER_MESHES_OFF, GRIPPER_MESHES_TO_BOXES)
+GRIPPER_MESHES_TO_SLAB_BOXES = 'gripper_meshes_to_slab_boxes'
+EDITS = (CYLINDERS_TO_BOXES, GRIPPER_MESHES_OFF, GRIPPER_MESHES_TO_BOXES, GRIPPER_MESHES_TO_SLAB_BOXES)
+GRIPPER_EDITS = (GRIPPER_MESHES_OFF, GRIPPER_MESHES_TO_BOXES, GRIPPER_MESHES_TO_SLAB_BOXES)  # one at most
+SLAB_CUTS = 48  # candidate cut planes per axis of a link's mesh frame
 JAX_EDITS = (CYLINDERS_TO_BOXES, GRIPPER_MESHES_TO_BOXES)  # what impl='jax' uses (envs.manipspace.MJX_MODEL_CHANGES)
 
 
@@ -32,14 +37,24 @@ def apply(m: mujoco.MjModel, edits=JAX_EDITS) -> mujoco.MjModel:
     meshes touch nothing of the robot (docs/parity.md finding 31). One contype bit that no geom uses does this:
     the boxes take it as their only contype (conaffinity 0), and their partners add it to their conaffinity.
 
+    gripper_meshes_to_slab_boxes: the same, but each mesh becomes several boxes that follow its hull more
+    closely (docs/parity.md finding 34): the hull is cut by planes normal to one axis of the mesh frame into
+    slabs, the axis and the cuts (of SLAB_CUTS + 1 evenly spaced planes) chosen to minimise the boxes' total
+    volume, and each box bounds the hull's part in its slab (the hull's vertices there and its cross-sections at
+    the slab's planes), so the boxes together still contain the hull. A compiled MjModel cannot gain geoms, so
+    the extra boxes take over the visual-only geoms of the same body (every Robotiq link has one; MJX renders
+    nothing): two boxes per link.
+
     gripper_meshes_off (impl='jax' before finding 31, kept for the ablation): those meshes stop colliding at all,
     which made cube-double task 4 far easier than in OGBench (finding 30)."""
     unknown = set(edits) - set(EDITS)
     if unknown:
         raise ValueError(f'unknown model edits {sorted(unknown)}; known: {list(EDITS)}')
-    if GRIPPER_MESHES_OFF in edits and GRIPPER_MESHES_TO_BOXES in edits:
-        raise ValueError(f'{GRIPPER_MESHES_OFF} and {GRIPPER_MESHES_TO_BOXES} exclude each other')
+    if len(set(edits) & set(GRIPPER_EDITS)) > 1:
+        raise ValueError(f'at most one of {list(GRIPPER_EDITS)}, got {sorted(set(edits) & set(GRIPPER_EDITS))}')
     boxed = []
+    spare = {b: [g for g in range(m.body_geomadr[b], m.body_geomadr[b] + m.body_geomnum[b])
+                 if not (m.geom_contype[g] or m.geom_conaffinity[g])] for b in range(m.nbody)}
     for g in range(m.ngeom):
         if not (m.geom_contype[g] or m.geom_conaffinity[g]):
             continue
@@ -54,23 +69,141 @@ def apply(m: mujoco.MjModel, edits=JAX_EDITS) -> mujoco.MjModel:
                 m.geom_contype[g] = 0
                 m.geom_conaffinity[g] = 0
             elif GRIPPER_MESHES_TO_BOXES in edits:
-                mesh = m.geom_dataid[g]
-                vert = m.mesh_vert[m.mesh_vertadr[mesh]:m.mesh_vertadr[mesh] + m.mesh_vertnum[mesh]]
-                lo, hi = vert.min(axis=0), vert.max(axis=0)
-                center, half = (lo + hi) / 2, (hi - lo) / 2
-                m.geom_type[g] = mujoco.mjtGeom.mjGEOM_BOX
-                m.geom_dataid[g] = -1
-                offset = np.zeros(3)
-                mujoco.mju_rotVecQuat(offset, center, m.geom_quat[g])
-                m.geom_pos[g] += offset
-                m.geom_sameframe[g] = mujoco.mjtSameFrame.mjSAMEFRAME_NONE  # else kinematics ignores geom_pos
-                m.geom_size[g] = half
-                m.geom_rbound[g] = np.linalg.norm(half)
-                m.geom_aabb[g] = (0, 0, 0, *half)
-                boxed.append(g)
+                vert = mesh_vertices(m, m.geom_dataid[g])
+                boxed += _mesh_to_boxes(m, g, [g], [(vert.min(axis=0), vert.max(axis=0))], _geom_rotation(m, g))
+            elif GRIPPER_MESHES_TO_SLAB_BOXES in edits:
+                body = m.geom_bodyid[g]
+                targets = [g] + spare[body]
+                vert = hull_vertices(m, m.geom_dataid[g]) @ _geom_rotation(m, g).T + m.geom_pos[g]  # body frame
+                frames = _pad_frames(m, body) or [_geom_rotation(m, g), np.eye(3)]
+                boxes, frame = min(((slab_boxes(vert @ r, len(targets)), r) for r in frames),
+                                   key=lambda bf: sum(np.prod(hi - lo) for lo, hi in bf[0]))
+                spare[body] = targets[len(boxes):]
+                boxed += _mesh_to_boxes(m, g, targets[:len(boxes)], boxes, frame, body_frame=True)
     if boxed:
         _collide_outside_robot(m, boxed)
+    if any(m.geom_bodyid[g] >= 0 and g not in _bvh_geoms(m, m.geom_bodyid[g]) for g in boxed):
+        # C MuJoCo's mid phase collides only the geoms its compile-time BVH lists, which leaves out the visual geoms
+        # that became boxes; without it C MuJoCo tries every geom pair of two bodies (the same contacts, more
+        # slowly). MJX ignores the flag.
+        m.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_MIDPHASE
     return m
+
+
+def _bvh_geoms(m: mujoco.MjModel, body: int) -> set[int]:
+    adr, num = m.body_bvhadr[body], m.body_bvhnum[body]
+    return set(m.bvh_nodeid[adr:adr + num].tolist()) if num else set()
+
+
+def mesh_vertices(m: mujoco.MjModel, mesh: int) -> np.ndarray:
+    return m.mesh_vert[m.mesh_vertadr[mesh]:m.mesh_vertadr[mesh] + m.mesh_vertnum[mesh]]
+
+
+def hull_vertices(m: mujoco.MjModel, mesh: int) -> np.ndarray:
+    """The vertices of MuJoCo's convex hull of a mesh (the shape C MuJoCo collides), in the mesh frame. mesh_graph
+    holds numvert, numface, vert_edgeadr[numvert], vert_globalid[numvert], ..."""
+    adr = m.mesh_graphadr[mesh]
+    if adr < 0:
+        return mesh_vertices(m, mesh)  # no hull computed: the vertices contain it
+    nv = m.mesh_graph[adr]
+    return m.mesh_vert[m.mesh_vertadr[mesh] + m.mesh_graph[adr + 2 + nv:adr + 2 + 2 * nv]]
+
+
+_SLAB_CACHE: dict = {}  # every env of a worker has the same meshes: compute their boxes once (about 3 s)
+
+
+def slab_boxes(vert: np.ndarray, n: int, cuts: int = SLAB_CUTS) -> list[tuple[np.ndarray, np.ndarray]]:
+    key = (hashlib.sha1(np.ascontiguousarray(vert, np.float64).tobytes()).hexdigest(), n, cuts)
+    if key not in _SLAB_CACHE:
+        _SLAB_CACHE[key] = _slab_boxes(np.asarray(vert, np.float64), n, cuts)
+    return [(lo.copy(), hi.copy()) for lo, hi in _SLAB_CACHE[key]]
+
+
+def _slab_boxes(vert: np.ndarray, n: int, cuts: int) -> list[tuple[np.ndarray, np.ndarray]]:
+    """At most n axis-aligned boxes (lo, hi) that together contain the convex hull of `vert`: slabs along the axis
+    and cut planes (of cuts + 1 evenly spaced) with the least total box volume (dynamic programming over the
+    planes). A slab's box bounds the hull's vertices in it and the hull's cross-sections at its two planes (the
+    points where segments between vertices on opposite sides cross the plane: their bounding box is the
+    cross-section's)."""
+    best = None
+    for axis in range(3):
+        x = vert[:, axis]
+        planes = np.linspace(x.min(), x.max(), cuts + 1)
+        sections = []
+        for c in planes:
+            below, above = vert[x < c], vert[x >= c]
+            if not len(below) or not len(above):
+                sections.append(vert[x == c])
+                continue
+            s = (c - below[:, None, axis]) / (above[None, :, axis] - below[:, None, axis])
+            crossing = (below[:, None] + s[..., None] * (above[None] - below[:, None])).reshape(-1, 3)
+            sections.append(np.stack([crossing.min(axis=0), crossing.max(axis=0)]))
+
+        def box(i, j):
+            pts = np.concatenate([vert[(x >= planes[i]) & (x <= planes[j])], sections[i], sections[j]])
+            return pts.min(axis=0), pts.max(axis=0)
+
+        boxes = {(i, j): box(i, j) for i in range(cuts) for j in range(i + 1, cuts + 1)}
+        volume = {k: float(np.prod(hi - lo)) for k, (lo, hi) in boxes.items()}
+        # cost[k][j]: least volume of k slabs covering planes 0..j, and the last slab's start
+        cost = [{j: (volume[0, j], 0) for j in range(1, cuts + 1)}]
+        for k in range(1, min(n, cuts)):
+            cost.append({j: min((cost[k - 1][i][0] + volume[i, j], i) for i in range(k, j)) for j in range(k + 1, cuts + 1)})
+        k = min(range(len(cost)), key=lambda k: cost[k][cuts][0])  # more slabs never cost more volume; ties: fewer
+        total, out, j = cost[k][cuts][0], [], cuts
+        for level in range(k, -1, -1):
+            i = cost[level][j][1]
+            out.append(boxes[i, j])
+            j = i
+        if best is None or total < best[0] - 1e-15:
+            best = (total, out[::-1])
+    return best[1]
+
+
+def _geom_rotation(m: mujoco.MjModel, g: int) -> np.ndarray:
+    r = np.zeros(9)
+    mujoco.mju_quat2Mat(r, m.geom_quat[g])
+    return r.reshape(3, 3)
+
+
+def _pad_frames(m: mujoco.MjModel, body: int) -> list[np.ndarray]:
+    """The orientation, in `body`'s frame, of a pad box rigidly attached to it (the followers carry the pads), or
+    none. A follower boxed in its mesh's principal frame reaches about 5 mm past the pads' grasp faces and takes
+    the cube's contacts from them; aligned with the pads, its boxes reach no further than its hull (finding 34)."""
+    d = mujoco.MjData(m)
+    mujoco.mj_kinematics(m, d)
+    for h in range(m.ngeom):
+        b = m.geom_bodyid[h]
+        if (b != body and m.body_weldid[b] == m.body_weldid[body] and 'pad' in m.body(b).name
+                and m.geom_type[h] == mujoco.mjtGeom.mjGEOM_BOX and (m.geom_contype[h] or m.geom_conaffinity[h])):
+            return [d.xmat[body].reshape(3, 3).T @ d.geom_xmat[h].reshape(3, 3)]
+    return []
+
+
+def _mesh_to_boxes(m: mujoco.MjModel, mesh_geom: int, targets: list[int], boxes, frame: np.ndarray,
+                   body_frame: bool = False) -> list[int]:
+    """Turn the geoms `targets` (the mesh geom first, then visual-only geoms of its body) into the boxes (lo, hi),
+    with the mesh geom's contact parameters. The boxes are given in coordinates x_f with x = frame @ x_f, x in the
+    body frame (body_frame) or else in the mesh geom's frame, whose rotation `frame` then is."""
+    pos = np.zeros(3) if body_frame else m.geom_pos[mesh_geom].copy()
+    quat = np.zeros(4)
+    mujoco.mju_mat2Quat(quat, np.asarray(frame, np.float64).ravel())
+    if not body_frame:
+        quat = m.geom_quat[mesh_geom].copy()  # the frame itself, exactly
+    for g, (lo, hi) in zip(targets, boxes):
+        center, half = (lo + hi) / 2, (hi - lo) / 2
+        if g != mesh_geom:
+            for field in ('condim', 'priority', 'friction', 'solmix', 'solref', 'solimp', 'margin', 'gap', 'group'):
+                getattr(m, f'geom_{field}')[g] = getattr(m, f'geom_{field}')[mesh_geom]
+        m.geom_type[g] = mujoco.mjtGeom.mjGEOM_BOX
+        m.geom_dataid[g] = -1
+        m.geom_pos[g] = pos + frame @ center
+        m.geom_quat[g] = quat
+        m.geom_sameframe[g] = mujoco.mjtSameFrame.mjSAMEFRAME_NONE  # else kinematics ignores geom_pos
+        m.geom_size[g] = half
+        m.geom_rbound[g] = np.linalg.norm(half)
+        m.geom_aabb[g] = (0, 0, 0, *half)
+    return list(targets[:len(boxes)])
 
 
 def _collide_outside_robot(m: mujoco.MjModel, boxed: list[int]) -> None:
@@ -85,3 +218,8 @@ def _collide_outside_robot(m: mujoco.MjModel, boxed: list[int]) -> None:
             m.geom_conaffinity[g] |= free
     m.geom_contype[boxed] = free
     m.geom_conaffinity[boxed] = 0
+    for b in range(m.nbody):  # C MuJoCo's broad phase filters bodies by these ORs of their geoms' bits
+        geoms = slice(m.body_geomadr[b], m.body_geomadr[b] + m.body_geomnum[b])
+        if m.body_geomnum[b]:
+            m.body_contype[b] = np.bitwise_or.reduce(m.geom_contype[geoms])
+            m.body_conaffinity[b] = np.bitwise_or.reduce(m.geom_conaffinity[geoms])

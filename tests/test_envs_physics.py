@@ -1,5 +1,6 @@
 """The clamp-aware implicitfast step of envs.physics against C MuJoCo's mj_step (float64)."""
 
+import copy
 import warnings
 
 import jax
@@ -314,3 +315,79 @@ def test_model_edits_persist_across_ogbench_resets_and_match_prepare_model():
     np.testing.assert_array_equal(bit_filter(m)[np.ix_(others, others)], bit_filter(pm)[np.ix_(others, others)])
     with pytest.raises(ValueError, match='known'):
         model_edits.apply(m, ('no_such_edit',))
+
+
+def test_slab_boxes_contain_the_hull_and_shrink_with_more_slabs():
+    """Every point of the hull (convex combinations of vertices, many across the cut planes) lies in a box; one
+    slab is the bounding box; more slabs never add volume and here remove some."""
+    from envs.model_edits import slab_boxes
+
+    rng = np.random.default_rng(0)
+    vert = rng.normal(size=(300, 3)) * (0.03, 0.01, 0.02)
+    vert = vert[np.linalg.norm(vert / (0.03, 0.01, 0.02), axis=1) < 2] @ np.array([[1, 0.4, 0], [0, 1, 0], [0.3, 0, 1]])
+    picks = rng.integers(0, len(vert), size=(20000, 4))
+    points = np.einsum('nk,nkd->nd', rng.dirichlet(np.ones(4), size=20000), vert[picks])
+    volumes = []
+    for n in (1, 2, 3):
+        boxes = slab_boxes(vert, n, cuts=24)
+        assert len(boxes) <= n
+        inside = np.zeros(len(points), bool)
+        for lo, hi in boxes:
+            inside |= ((points >= lo - 1e-12) & (points <= hi + 1e-12)).all(axis=1)
+        assert inside.all(), (n, (~inside).sum())
+        volumes.append(sum(np.prod(hi - lo) for lo, hi in boxes))
+    np.testing.assert_allclose(volumes[0], np.prod(vert.max(axis=0) - vert.min(axis=0)))
+    assert volumes[0] > volumes[1] >= volumes[2]
+
+
+def test_gripper_slab_boxes_contain_the_hulls_collide_in_c_mujoco_and_stay_behind_the_pads():
+    """gripper_meshes_to_slab_boxes: each Robotiq link's mesh becomes two boxes (its own geom and the link's
+    visual geom) that together contain MuJoCo's hull of the mesh; C MuJoCo finds contacts with every box (the
+    visual geoms are missing from the compile-time BVH, so the edit turns the mid phase off); the fingertip
+    boxes reach no closer to the other finger than the pads do (finding 34)."""
+    from envs import model_edits
+
+    env = ogbench.make_env_and_datasets('cube-single-play-singletask-task2-v0', env_only=True)
+    env.reset(seed=0)
+    pm = copy.deepcopy(env.unwrapped._model)
+    m = model_edits.apply(env.unwrapped._model, (model_edits.CYLINDERS_TO_BOXES, model_edits.GRIPPER_MESHES_TO_SLAB_BOXES))
+    links = [g for g in range(pm.ngeom) if pm.geom_type[g] == mujoco.mjtGeom.mjGEOM_MESH
+             and 'robotiq' in pm.body(pm.geom_bodyid[g]).name and (pm.geom_contype[g] or pm.geom_conaffinity[g])]
+    boxes = {g: [h for h in range(m.ngeom) if m.geom_bodyid[h] == pm.geom_bodyid[g]
+                 and m.geom_type[h] == mujoco.mjtGeom.mjGEOM_BOX and m.geom_conaffinity[h] == 0 and m.geom_contype[h]]
+             for g in links}
+    assert len(links) == 10 and all(len(b) == 2 for b in boxes.values())
+    assert m.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_MIDPHASE
+    pd, d = mujoco.MjData(pm), mujoco.MjData(m)
+    mujoco.mj_kinematics(pm, pd)
+    mujoco.mj_kinematics(m, d)
+    for g, own in boxes.items():
+        world = pd.geom_xpos[g] + model_edits.hull_vertices(pm, pm.geom_dataid[g]) @ pd.geom_xmat[g].reshape(3, 3).T
+        inside = np.zeros(len(world), bool)
+        for h in own:
+            local = (world - d.geom_xpos[h]) @ d.geom_xmat[h].reshape(3, 3)
+            inside |= (np.abs(local) <= m.geom_size[h] + 1e-7).all(axis=1)
+        assert inside.all(), pm.body(pm.geom_bodyid[g]).name
+
+    cube = m.body('object_0').id
+    qadr = m.jnt_qposadr[m.body_jntadr[cube]]
+    for h in sum(boxes.values(), []):  # the cube at a box's centre touches that box
+        mujoco.mj_resetData(m, d)
+        mujoco.mj_kinematics(m, d)
+        d.qpos[qadr:qadr + 3] = d.geom_xpos[h]
+        mujoco.mj_forward(m, d)
+        assert any(h in (c.geom1, c.geom2) for c in d.contact[:d.ncon]), m.geom(h)
+
+    mujoco.mj_kinematics(m, d)
+    for side, other in (('right', 'left'), ('left', 'right')):
+        pads = [h for h in range(m.ngeom) if m.body(m.geom_bodyid[h]).name == f'ur5e/robotiq/{side}_pad'
+                and m.geom_contype[h]]
+        inward = d.xpos[m.body(f'ur5e/robotiq/{other}_pad').id] - d.xpos[m.body(f'ur5e/robotiq/{side}_pad').id]
+        inward /= np.linalg.norm(inward)
+
+        def reach(h):
+            corners = np.array(np.meshgrid(*[(-1, 1)] * 3)).reshape(3, -1).T * m.geom_size[h]
+            return ((d.geom_xpos[h] + corners @ d.geom_xmat[h].reshape(3, 3).T) @ inward).max()
+
+        follower = next(g for g in links if pm.body(pm.geom_bodyid[g]).name == f'ur5e/robotiq/{side}_follower')
+        assert max(reach(h) for h in boxes[follower]) < max(reach(h) for h in pads)
