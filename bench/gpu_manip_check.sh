@@ -10,7 +10,7 @@
 #   cube_double   the same
 #   scene         the same (closed loop: the sequenced scene oracles)
 #   cl_cube_single, cl_cube_double, cl_scene  closed-loop success only (all 5 tasks x 200 episodes per noise
-#                 level; CL_NOISE, default "0.1 0.5")
+#                 level; CL_NOISE, default "0.1 0.5"; CL_TASKS, e.g. "4 5", runs only those tasks)
 #   antmaze       envs.parity antmaze-large: resets, one-step and open-loop agreement, random-torque rollouts
 #   humanoid      the same for humanoidmaze-medium task 1;  soccer  the same for antsoccer-arena task 4
 #   ab_ant, ab_cube  bench/physics_ab.py --patch line-search at 1600 worlds: MJX's line search against ours, one
@@ -100,7 +100,7 @@ warp_prof() {  # name, env id, limit, extra args: bench/warp_profile.py with a k
   echo "== $1 (rc $?)"; grep -v '^{' $OUT/warp_profile_$1.log | tail -1 | cut -c1-500
   trace_tail $1
 }
-CL="--closed-loop 200 --oracle-noise ${CL_NOISE:-0.1 0.5} --workers 16 --cpu-envs 200"  # 200 x 230 MB fits the 128 GB host
+CL="--closed-loop 200 --oracle-noise ${CL_NOISE:-0.1 0.5} --workers 16 --cpu-envs 200 ${CL_TASKS:+--tasks $CL_TASKS}"  # 200 x 230 MB fits the 128 GB host
 CL_ONLY="--resets 0 --states 0 $CL"  # argparse keeps the last value of a flag
 WARP="--impl warp --precision float32"
 WARP_BENCH="--backends ${WARP_BACKENDS:-mjx} --mjx-impl warp --mjx-precision float32 --mjx-repeats 2"  # the first run builds Warp's kernels

@@ -34,10 +34,11 @@ MJX_MODEL_CHANGES = {
         'cylinder-mesh/cylinder-box collisions; the box keeps the axial extent and the flat ends. These are the '
         "UR5e wrist_3 'eef_collision' (all manipulation envs) and, in scene, the button rods and caps and the "
         'window-handle discs',
-        'the Robotiq 2F-85 mesh geoms (base_mount, base, drivers, couplers, spring links, followers) become the '
-        'bounding boxes of their vertices, colliding only with what lies outside the robot (convex-mesh '
-        'collisions dominate MJX cost; the pads are boxes already). Turning them off instead made cube-double '
-        'task 4 easier than in OGBench (docs/parity.md findings 30, 31)',
+        'the Robotiq 2F-85 mesh geoms (base_mount, base, drivers, couplers, spring links, followers) become two '
+        'boxes each (the link\'s visual geom is the second) that contain the hull slab by slab, the fingertips\' '
+        'aligned with their pads, colliding only with what lies outside the robot (convex-mesh collisions '
+        'dominate MJX cost; the pads are boxes already). Turning them off made cube-double task 4 easier than in '
+        'OGBench, and one bounding box per link failed scene tasks 4 and 5 (docs/parity.md findings 30, 31, 33, 34)',
         'body pairs of fixtures (bodies that are static or move only on limited slide joints: scene\'s drawer, '
         'window and buttons) whose geoms cannot touch anywhere in their joint ranges (bounding spheres apart by '
         'more than the travel plus 5 cm) are excluded from collision detection: MJX-JAX has no broad phase, so '

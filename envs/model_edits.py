@@ -20,7 +20,7 @@ GRIPPER_MESHES_TO_SLAB_BOXES = 'gripper_meshes_to_slab_boxes'
 EDITS = (CYLINDERS_TO_BOXES, GRIPPER_MESHES_OFF, GRIPPER_MESHES_TO_BOXES, GRIPPER_MESHES_TO_SLAB_BOXES)
 GRIPPER_EDITS = (GRIPPER_MESHES_OFF, GRIPPER_MESHES_TO_BOXES, GRIPPER_MESHES_TO_SLAB_BOXES)  # one at most
 SLAB_CUTS = 48  # candidate cut planes per axis of a link's mesh frame
-JAX_EDITS = (CYLINDERS_TO_BOXES, GRIPPER_MESHES_TO_BOXES)  # what impl='jax' uses (envs.manipspace.MJX_MODEL_CHANGES)
+JAX_EDITS = (CYLINDERS_TO_BOXES, GRIPPER_MESHES_TO_SLAB_BOXES)  # what impl='jax' uses (envs.manipspace.MJX_MODEL_CHANGES)
 
 
 def apply(m: mujoco.MjModel, edits=JAX_EDITS) -> mujoco.MjModel:
@@ -37,12 +37,14 @@ def apply(m: mujoco.MjModel, edits=JAX_EDITS) -> mujoco.MjModel:
     meshes touch nothing of the robot (docs/parity.md finding 31). One contype bit that no geom uses does this:
     the boxes take it as their only contype (conaffinity 0), and their partners add it to their conaffinity.
 
-    gripper_meshes_to_slab_boxes: the same, but each mesh becomes several boxes that follow its hull more
-    closely (docs/parity.md finding 34): the hull is cut by planes normal to one axis of the mesh frame into
-    slabs, the axis and the cuts (of SLAB_CUTS + 1 evenly spaced planes) chosen to minimise the boxes' total
-    volume, and each box bounds the hull's part in its slab (the hull's vertices there and its cross-sections at
-    the slab's planes), so the boxes together still contain the hull. A compiled MjModel cannot gain geoms, so
-    the extra boxes take over the visual-only geoms of the same body (every Robotiq link has one; MJX renders
+    gripper_meshes_to_slab_boxes (what impl='jax' uses since finding 34): the same, but each mesh becomes several
+    boxes that follow its hull more closely. The hull is cut into slabs by planes normal to one axis of a frame;
+    the axis and the cuts (of SLAB_CUTS + 1 evenly spaced planes) minimise the boxes' total volume, and each box
+    bounds the hull's part in its slab (the hull's vertices there and its cross-sections at the slab's planes),
+    so the boxes together still contain the hull. The frame is the mesh's principal frame or its body's frame,
+    whichever gives less volume, except for the followers (the fingertips), whose boxes are aligned with the
+    pads they carry, so that they cannot reach past the pads' grasp faces. A compiled MjModel cannot gain geoms,
+    so the extra boxes take over the visual-only geoms of the same body (every Robotiq link has one; MJX renders
     nothing): two boxes per link.
 
     gripper_meshes_off (impl='jax' before finding 31, kept for the ablation): those meshes stop colliding at all,

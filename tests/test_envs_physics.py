@@ -270,7 +270,7 @@ def test_line_search_runs_only_for_worlds_still_solving():
 def test_model_edits_persist_across_ogbench_resets_and_match_prepare_model():
     """The CPU ablation (--cpu-model-edits) edits OGBench's compiled model in place after the first reset; later
     seeded resets must keep the edits and give the same start as an unedited env. The gripper boxes contain the
-    meshes' vertices and collide with the cubes and the floor but not with the robot."""
+    meshes' hulls and collide with the cubes and the floor but not with the robot."""
     from envs import model_edits
 
     edited, plain = (ogbench.make_env_and_datasets('cube-double-play-singletask-task4-v0', env_only=True)
@@ -294,12 +294,14 @@ def test_model_edits_persist_across_ogbench_resets_and_match_prepare_model():
     d = mujoco.MjData(m)
     d.qpos[:], d.mocap_pos[:] = pd.qpos, pd.mocap_pos
     mujoco.mj_forward(m, d)
-    for g in boxed:  # every mesh vertex, placed by OGBench's model, lies in its box, placed by the edited one
-        mesh = pm.geom_dataid[g]
-        vert = pm.mesh_vert[pm.mesh_vertadr[mesh]:pm.mesh_vertadr[mesh] + pm.mesh_vertnum[mesh]]
-        world = pd.geom_xpos[g] + vert @ pd.geom_xmat[g].reshape(3, 3).T
-        local = (world - d.geom_xpos[g]) @ d.geom_xmat[g].reshape(3, 3)
-        assert (np.abs(local) <= m.geom_size[g] + 1e-7).all(), (np.abs(local) - m.geom_size[g]).max()
+    for g in boxed:  # every hull vertex, placed by OGBench's model, lies in a box of its link, placed by the edited one
+        world = pd.geom_xpos[g] + model_edits.hull_vertices(pm, pm.geom_dataid[g]) @ pd.geom_xmat[g].reshape(3, 3).T
+        inside = np.zeros(len(world), bool)
+        for h in range(m.body_geomadr[m.geom_bodyid[g]], m.body_geomadr[m.geom_bodyid[g]] + m.body_geomnum[m.geom_bodyid[g]]):
+            if m.geom_type[h] == mujoco.mjtGeom.mjGEOM_BOX and m.geom_contype[h] == m.geom_contype[g]:
+                local = (world - d.geom_xpos[h]) @ d.geom_xmat[h].reshape(3, 3)
+                inside |= (np.abs(local) <= m.geom_size[h] + 1e-7).all(axis=1)
+        assert inside.all(), pm.body(pm.geom_bodyid[g]).name
 
     def pairs_with(g):
         return {m.body(m.geom_bodyid[o]).name for o in range(m.ngeom)
@@ -311,7 +313,7 @@ def test_model_edits_persist_across_ogbench_resets_and_match_prepare_model():
         ct, ca = model.geom_contype[:, None], model.geom_conaffinity[None, :]
         return ((ct & ca) | (ct.T & ca.T)) > 0
 
-    others = np.setdiff1d(np.arange(m.ngeom), boxed)  # every pair without a box collides as in OGBench
+    others = np.flatnonzero(m.geom_contype != m.geom_contype[boxed[0]])  # every pair without a box collides as in OGBench
     np.testing.assert_array_equal(bit_filter(m)[np.ix_(others, others)], bit_filter(pm)[np.ix_(others, others)])
     with pytest.raises(ValueError, match='known'):
         model_edits.apply(m, ('no_such_edit',))
@@ -391,3 +393,22 @@ def test_gripper_slab_boxes_contain_the_hulls_collide_in_c_mujoco_and_stay_behin
 
         follower = next(g for g in links if pm.body(pm.geom_bodyid[g]).name == f'ur5e/robotiq/{side}_follower')
         assert max(reach(h) for h in boxes[follower]) < max(reach(h) for h in pads)
+
+
+def test_mjx_jax_cube_env_pairs_every_gripper_box_with_the_cube():
+    """MJX pairs geoms by their bits, not by a compile-time BVH: the port pairs every gripper box (both of each
+    link) with the cube, and none with the robot."""
+    from envs import registry
+
+    env = registry.make('cube-single-play-singletask-task2-v0', impl='jax')
+    m = env.mj_model
+    boxes = [g for g in range(m.ngeom) if 'robotiq' in m.body(m.geom_bodyid[g]).name
+             and 'pad' not in m.body(m.geom_bodyid[g]).name and m.geom_contype[g]]
+    assert len(boxes) == 20 and (m.geom_type[boxes] == mujoco.mjtGeom.mjGEOM_BOX).all()
+    cube = [g for g in range(m.ngeom) if m.body(m.geom_bodyid[g]).name == 'object_0' and m.geom_contype[g]]
+    from mujoco.mjx._src.collision_driver import geom_pairs  # what MJX collides (mujoco-mjx is pinned < 3.18)
+
+    pairs = {tuple(sorted((int(g1), int(g2)))) for g1, g2, _ in geom_pairs(env.model)}
+    assert all(tuple(sorted((g, c))) in pairs for g in boxes for c in cube)
+    assert not any(tuple(sorted((g, h))) in pairs for g in boxes for h in range(m.ngeom)  # nor the robot
+                   if m.body(m.geom_bodyid[h]).name.startswith('ur5e/'))

@@ -1,0 +1,81 @@
+"""Which gripper links touch what outside the robot, in OGBench's scene env with or without model edits.
+
+    python bench/gripper_contacts.py --task 5 --episodes 30 [--edits gripper_meshes_to_slab_boxes] --json F
+
+Drives OGBench's own env (C MuJoCo) with the sequenced scene oracles of envs.oracles (noise 0.1) and counts,
+per (gripper link, partner geom), the control steps whose final state has a contact between them (pads left
+out: they are meant to touch). docs/parity.md finding 34 compares the counts of OGBench's model and the edits.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import json
+import warnings
+
+import numpy as np
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument('--task', type=int, default=5)
+    p.add_argument('--episodes', type=int, default=30)
+    p.add_argument('--edits', nargs='*', default=[], help='envs.model_edits names applied to OGBench\'s model')
+    p.add_argument('--noise', type=float, default=0.1)
+    p.add_argument('--seed', type=int, default=7)
+    p.add_argument('--top', type=int, default=25)
+    p.add_argument('--json')
+    args = p.parse_args(argv)
+    warnings.filterwarnings('ignore')
+    from envs import model_edits, registry
+    from envs.oracles import SceneOraclePolicy
+    from vgfm_mjx.evaluation.cpu_worker import make_ogbench_env
+
+    env_id = f'scene-play-singletask-task{args.task}-v0'
+    port = registry.make(env_id)  # only for the task goals and the oracles' reference env
+    t = args.task - 1
+    goals = {'xyzs': port.task_goal_xyzs[t:t + 1], 'buttons': port.task_goal_buttons[t:t + 1],
+             'drawer': port.task_goal_drawer[t:t + 1], 'window': port.task_goal_window[t:t + 1]}
+    envs = [make_ogbench_env(env_id) for _ in range(args.episodes)]
+    obs = []
+    for i, e in enumerate(envs):
+        e.reset(seed=0)
+        if args.edits:
+            model_edits.apply(e.unwrapped._model, tuple(args.edits))
+        obs.append(e.reset(seed=1000 + i)[0])
+    m = envs[0].unwrapped._model
+    robot = np.array([m.body(b).name.startswith('ur5e/') for b in m.geom_bodyid])
+    link = {g: m.body(m.geom_bodyid[g]).name.split('/')[-1] for g in range(m.ngeom)
+            if 'robotiq' in m.body(m.geom_bodyid[g]).name and 'pad' not in m.body(m.geom_bodyid[g]).name}
+    policy = SceneOraclePolicy(port.reference, goals, args.episodes, noise=args.noise, seed=args.seed)
+    steps = collections.Counter()
+    active = np.ones(args.episodes, bool)
+    success = np.zeros(args.episodes, bool)
+    length = np.zeros(args.episodes, int)
+    obs = np.stack(obs)
+    while active.any():
+        actions = policy(obs[None])[0]
+        for i in np.flatnonzero(active):
+            ob, _, terminated, truncated, info = envs[i].step(actions[i])
+            obs[i], length[i], success[i] = ob, length[i] + 1, success[i] or info['success']
+            active[i] = not (terminated or truncated)
+            d = envs[i].unwrapped._data
+            touching = set()
+            for c in d.contact[:d.ncon]:
+                for a, b in ((c.geom1, c.geom2), (c.geom2, c.geom1)):
+                    if a in link and not robot[b]:
+                        touching.add(f'{link[a]} | {m.geom(b).name or f"geom {b}"} ({m.body(m.geom_bodyid[b]).name})')
+            steps.update(touching)
+    out = {'env_id': env_id, 'edits': args.edits, 'episodes': args.episodes, 'noise': args.noise,
+           'success': float(success.mean()), 'mean_length': float(length.mean()),
+           'contact_steps': dict(steps.most_common(args.top))}
+    print(json.dumps(out, indent=1))
+    if args.json:
+        with open(args.json, 'w') as f:
+            json.dump(out, f, indent=1)
+    return 0
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())
