@@ -1,8 +1,8 @@
-"""Which gripper links touch what outside the robot, in OGBench's scene env with or without model edits.
+"""Which gripper links touch what outside the robot, in OGBench's cube or scene env with or without model edits.
 
-    python bench/gripper_contacts.py --task 5 --episodes 30 [--edits gripper_meshes_to_slab_boxes] --json F
+    python bench/gripper_contacts.py scene-play-singletask-task5-v0 --episodes 30 [--edits EDIT...] --json F
 
-Drives OGBench's own env (C MuJoCo) with the sequenced scene oracles of envs.oracles (noise 0.1) and counts,
+Drives OGBench's own env (C MuJoCo) with the plan oracles of envs.oracles (noise 0.1; scene's sequenced) and counts,
 per (gripper link, partner geom), the control steps whose final state has a contact between them (pads left
 out: they are meant to touch). docs/parity.md finding 34 compares the counts of OGBench's model and the edits.
 """
@@ -19,7 +19,7 @@ import numpy as np
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument('--task', type=int, default=5)
+    p.add_argument('env_id', help='a cube or scene singletask id')
     p.add_argument('--episodes', type=int, default=30)
     p.add_argument('--edits', nargs='*', default=[], help='envs.model_edits names applied to OGBench\'s model')
     p.add_argument('--noise', type=float, default=0.1)
@@ -29,14 +29,20 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     warnings.filterwarnings('ignore')
     from envs import model_edits, registry
-    from envs.oracles import SceneOraclePolicy
+    from envs.oracles import CubeOraclePolicy, SceneOraclePolicy
     from vgfm_mjx.evaluation.cpu_worker import make_ogbench_env
 
-    env_id = f'scene-play-singletask-task{args.task}-v0'
+    env_id = args.env_id
+    if not env_id.startswith(('cube-', 'scene-')) or registry.task_number(env_id) is None:
+        raise SystemExit(f'{env_id}: give a cube or scene singletask id with its task, e.g. scene-play-singletask-task5-v0')
     port = registry.make(env_id)  # only for the task goals and the oracles' reference env
-    t = args.task - 1
-    goals = {'xyzs': port.task_goal_xyzs[t:t + 1], 'buttons': port.task_goal_buttons[t:t + 1],
-             'drawer': port.task_goal_drawer[t:t + 1], 'window': port.task_goal_window[t:t + 1]}
+    t = registry.task_number(env_id) - 1
+    goals = port.task_goal_xyzs[t:t + 1]
+    oracle = CubeOraclePolicy
+    if env_id.startswith('scene-'):
+        oracle = SceneOraclePolicy
+        goals = {'xyzs': goals, 'buttons': port.task_goal_buttons[t:t + 1],
+                 'drawer': port.task_goal_drawer[t:t + 1], 'window': port.task_goal_window[t:t + 1]}
     envs = [make_ogbench_env(env_id) for _ in range(args.episodes)]
     obs = []
     for i, e in enumerate(envs):
@@ -48,7 +54,7 @@ def main(argv=None) -> int:
     robot = np.array([m.body(b).name.startswith('ur5e/') for b in m.geom_bodyid])
     link = {g: m.body(m.geom_bodyid[g]).name.split('/')[-1] for g in range(m.ngeom)
             if 'robotiq' in m.body(m.geom_bodyid[g]).name and 'pad' not in m.body(m.geom_bodyid[g]).name}
-    policy = SceneOraclePolicy(port.reference, goals, args.episodes, noise=args.noise, seed=args.seed)
+    policy = oracle(port.reference, goals, args.episodes, noise=args.noise, seed=args.seed)
     steps = collections.Counter()
     active = np.ones(args.episodes, bool)
     success = np.zeros(args.episodes, bool)

@@ -19,7 +19,7 @@ GRIPPER_MESHES_TO_BOXES = 'gripper_meshes_to_boxes'
 GRIPPER_MESHES_TO_SLAB_BOXES = 'gripper_meshes_to_slab_boxes'
 EDITS = (CYLINDERS_TO_BOXES, GRIPPER_MESHES_OFF, GRIPPER_MESHES_TO_BOXES, GRIPPER_MESHES_TO_SLAB_BOXES)
 GRIPPER_EDITS = (GRIPPER_MESHES_OFF, GRIPPER_MESHES_TO_BOXES, GRIPPER_MESHES_TO_SLAB_BOXES)  # one at most
-SLAB_CUTS = 48  # candidate cut planes per axis of a link's mesh frame
+SLAB_CUTS = 48  # candidate cut planes per axis and part of a link's hull
 JAX_EDITS = (CYLINDERS_TO_BOXES, GRIPPER_MESHES_TO_SLAB_BOXES)  # what impl='jax' uses (envs.manipspace.MJX_MODEL_CHANGES)
 
 
@@ -57,6 +57,13 @@ def apply(m: mujoco.MjModel, edits=JAX_EDITS) -> mujoco.MjModel:
     boxed = []
     spare = {b: [g for g in range(m.body_geomadr[b], m.body_geomadr[b] + m.body_geomnum[b])
                  if not (m.geom_contype[g] or m.geom_conaffinity[g])] for b in range(m.nbody)}
+    meshes = {m.geom_bodyid[g] for g in range(m.ngeom) if m.geom_type[g] == mujoco.mjtGeom.mjGEOM_MESH
+              and (m.geom_contype[g] or m.geom_conaffinity[g])}
+    for b in range(m.nbody):  # a Robotiq body without a mesh to box (the pads) lends its visual geoms to its link
+        if b not in meshes and spare[b] and 'robotiq' in m.body(b).name:
+            link = [a for a in meshes if m.body_weldid[a] == m.body_weldid[b]]
+            if len(link) == 1:
+                spare[link[0]] = spare[link[0]] + spare.pop(b)
     for g in range(m.ngeom):
         if not (m.geom_contype[g] or m.geom_conaffinity[g]):
             continue
@@ -78,7 +85,7 @@ def apply(m: mujoco.MjModel, edits=JAX_EDITS) -> mujoco.MjModel:
                 targets = [g] + spare[body]
                 vert = hull_vertices(m, m.geom_dataid[g]) @ _geom_rotation(m, g).T + m.geom_pos[g]  # body frame
                 frames = _pad_frames(m, body) or [_geom_rotation(m, g), np.eye(3)]
-                boxes, frame = min(((slab_boxes(vert @ r, len(targets)), r) for r in frames),
+                boxes, frame = min(((hull_boxes(vert @ r, len(targets)), r) for r in frames),
                                    key=lambda bf: sum(np.prod(hi - lo) for lo, hi in bf[0]))
                 spare[body] = targets[len(boxes):]
                 boxed += _mesh_to_boxes(m, g, targets[:len(boxes)], boxes, frame, body_frame=True)
@@ -111,55 +118,72 @@ def hull_vertices(m: mujoco.MjModel, mesh: int) -> np.ndarray:
     return m.mesh_vert[m.mesh_vertadr[mesh] + m.mesh_graph[adr + 2 + nv:adr + 2 + 2 * nv]]
 
 
-_SLAB_CACHE: dict = {}  # every env of a worker has the same meshes: compute their boxes once (about 3 s)
+_BOX_CACHE: dict = {}  # every env of a worker has the same meshes: compute their boxes once (seconds)
 
 
-def slab_boxes(vert: np.ndarray, n: int, cuts: int = SLAB_CUTS) -> list[tuple[np.ndarray, np.ndarray]]:
+def hull_boxes(vert: np.ndarray, n: int, cuts: int = SLAB_CUTS) -> list[tuple[np.ndarray, np.ndarray]]:
+    """At most n axis-aligned boxes (lo, hi) that together contain the convex hull of `vert`. Greedy cuts: each
+    splits one box's part of the hull by a plane normal to an axis, the box, axis and plane (of cuts + 1 evenly
+    spaced across that part) chosen to remove the most box volume. A part is kept exactly, as the vertices of
+    its convex hull: the hull's vertices on its side of every cut and the points where segments between vertices
+    on opposite sides cross the cut planes."""
     key = (hashlib.sha1(np.ascontiguousarray(vert, np.float64).tobytes()).hexdigest(), n, cuts)
-    if key not in _SLAB_CACHE:
-        _SLAB_CACHE[key] = _slab_boxes(np.asarray(vert, np.float64), n, cuts)
-    return [(lo.copy(), hi.copy()) for lo, hi in _SLAB_CACHE[key]]
+    if key not in _BOX_CACHE:
+        _BOX_CACHE[key] = _hull_boxes(np.asarray(vert, np.float64), n, cuts)
+    return [(lo.copy(), hi.copy()) for lo, hi in _BOX_CACHE[key]]
 
 
-def _slab_boxes(vert: np.ndarray, n: int, cuts: int) -> list[tuple[np.ndarray, np.ndarray]]:
-    """At most n axis-aligned boxes (lo, hi) that together contain the convex hull of `vert`: slabs along the axis
-    and cut planes (of cuts + 1 evenly spaced) with the least total box volume (dynamic programming over the
-    planes). A slab's box bounds the hull's vertices in it and the hull's cross-sections at its two planes (the
-    points where segments between vertices on opposite sides cross the plane: their bounding box is the
-    cross-section's)."""
+def _crossings(points: np.ndarray, axis: int, c: float) -> np.ndarray:
+    """Where the segments between the points below and above the plane x[axis] = c cross it."""
+    below, above = points[points[:, axis] < c], points[points[:, axis] >= c]
+    if not len(below) or not len(above):
+        return points[:0]
+    s = (c - below[:, None, axis]) / (above[None, :, axis] - below[:, None, axis])
+    cross = (below[:, None] + s[..., None] * (above[None] - below[:, None])).reshape(-1, 3)
+    cross[:, axis] = c
+    return cross
+
+
+def _volume(points: np.ndarray) -> float:
+    return float(np.prod(points.max(axis=0) - points.min(axis=0))) if len(points) else 0.0
+
+
+def _best_cut(points: np.ndarray, cuts: int):
+    """(volume of the two parts' boxes, axis, plane) of the best cut of one part, or None if it is flat."""
     best = None
     for axis in range(3):
-        x = vert[:, axis]
-        planes = np.linspace(x.min(), x.max(), cuts + 1)
-        sections = []
-        for c in planes:
-            below, above = vert[x < c], vert[x >= c]
-            if not len(below) or not len(above):
-                sections.append(vert[x == c])
-                continue
-            s = (c - below[:, None, axis]) / (above[None, :, axis] - below[:, None, axis])
-            crossing = (below[:, None] + s[..., None] * (above[None] - below[:, None])).reshape(-1, 3)
-            sections.append(np.stack([crossing.min(axis=0), crossing.max(axis=0)]))
+        x = points[:, axis]
+        for c in np.linspace(x.min(), x.max(), cuts + 1)[1:-1]:
+            cross = _crossings(points, axis, c)
+            vol = _volume(np.concatenate([points[x <= c], cross])) + _volume(np.concatenate([points[x >= c], cross]))
+            if best is None or vol < best[0]:
+                best = (vol, axis, c)
+    return best
 
-        def box(i, j):
-            pts = np.concatenate([vert[(x >= planes[i]) & (x <= planes[j])], sections[i], sections[j]])
-            return pts.min(axis=0), pts.max(axis=0)
 
-        boxes = {(i, j): box(i, j) for i in range(cuts) for j in range(i + 1, cuts + 1)}
-        volume = {k: float(np.prod(hi - lo)) for k, (lo, hi) in boxes.items()}
-        # cost[k][j]: least volume of k slabs covering planes 0..j, and the last slab's start
-        cost = [{j: (volume[0, j], 0) for j in range(1, cuts + 1)}]
-        for k in range(1, min(n, cuts)):
-            cost.append({j: min((cost[k - 1][i][0] + volume[i, j], i) for i in range(k, j)) for j in range(k + 1, cuts + 1)})
-        k = min(range(len(cost)), key=lambda k: cost[k][cuts][0])  # more slabs never cost more volume; ties: fewer
-        total, out, j = cost[k][cuts][0], [], cuts
-        for level in range(k, -1, -1):
-            i = cost[level][j][1]
-            out.append(boxes[i, j])
-            j = i
-        if best is None or total < best[0] - 1e-15:
-            best = (total, out[::-1])
-    return best[1]
+def _hull_points(points: np.ndarray) -> np.ndarray:
+    from scipy.spatial import ConvexHull, QhullError  # scipy comes with jax
+
+    try:
+        return points[ConvexHull(points).vertices]
+    except QhullError:  # a flat part: its points as they are
+        return points
+
+
+def _hull_boxes(vert: np.ndarray, n: int, cuts: int) -> list[tuple[np.ndarray, np.ndarray]]:
+    parts = [vert]
+    for _ in range(n - 1):
+        options = [(_volume(p) - cut[0], k, cut) for k, p in enumerate(parts) if (cut := _best_cut(p, cuts))]
+        if not options:
+            break
+        gain, k, (_, axis, c) = max(options, key=lambda o: o[0])
+        if gain <= 0:
+            break
+        p = parts.pop(k)
+        cross = _crossings(p, axis, c)
+        parts += [_hull_points(np.concatenate([p[p[:, axis] <= c], cross])),
+                  _hull_points(np.concatenate([p[p[:, axis] >= c], cross]))]
+    return [(p.min(axis=0), p.max(axis=0)) for p in parts]
 
 
 def _geom_rotation(m: mujoco.MjModel, g: int) -> np.ndarray:
@@ -184,7 +208,8 @@ def _pad_frames(m: mujoco.MjModel, body: int) -> list[np.ndarray]:
 
 def _mesh_to_boxes(m: mujoco.MjModel, mesh_geom: int, targets: list[int], boxes, frame: np.ndarray,
                    body_frame: bool = False) -> list[int]:
-    """Turn the geoms `targets` (the mesh geom first, then visual-only geoms of its body) into the boxes (lo, hi),
+    """Turn the geoms `targets` (the mesh geom first, then visual-only geoms of bodies welded to its own) into the
+    boxes (lo, hi),
     with the mesh geom's contact parameters. The boxes are given in coordinates x_f with x = frame @ x_f, x in the
     body frame (body_frame) or else in the mesh geom's frame, whose rotation `frame` then is."""
     pos = np.zeros(3) if body_frame else m.geom_pos[mesh_geom].copy()
@@ -192,6 +217,9 @@ def _mesh_to_boxes(m: mujoco.MjModel, mesh_geom: int, targets: list[int], boxes,
     mujoco.mju_mat2Quat(quat, np.asarray(frame, np.float64).ravel())
     if not body_frame:
         quat = m.geom_quat[mesh_geom].copy()  # the frame itself, exactly
+    d = mujoco.MjData(m)
+    mujoco.mj_kinematics(m, d)  # a target on another body welded to the mesh's: place it through the world pose
+    home = m.geom_bodyid[mesh_geom]
     for g, (lo, hi) in zip(targets, boxes):
         center, half = (lo + hi) / 2, (hi - lo) / 2
         if g != mesh_geom:
@@ -201,6 +229,10 @@ def _mesh_to_boxes(m: mujoco.MjModel, mesh_geom: int, targets: list[int], boxes,
         m.geom_dataid[g] = -1
         m.geom_pos[g] = pos + frame @ center
         m.geom_quat[g] = quat
+        if m.geom_bodyid[g] != home:
+            r_home, r_own = d.xmat[home].reshape(3, 3), d.xmat[m.geom_bodyid[g]].reshape(3, 3)
+            m.geom_pos[g] = r_own.T @ (d.xpos[home] + r_home @ m.geom_pos[g] - d.xpos[m.geom_bodyid[g]])
+            mujoco.mju_mat2Quat(m.geom_quat[g], (r_own.T @ r_home @ frame).ravel())
         m.geom_sameframe[g] = mujoco.mjtSameFrame.mjSAMEFRAME_NONE  # else kinematics ignores geom_pos
         m.geom_size[g] = half
         m.geom_rbound[g] = np.linalg.norm(half)

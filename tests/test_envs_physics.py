@@ -267,6 +267,14 @@ def test_line_search_runs_only_for_worlds_still_solving():
     assert solver._linesearch is physics._linesearch_of_active_worlds
 
 
+def _gripper_link_boxes(m, body):
+    """The boxes standing in for a Robotiq link's mesh: on its body and, for a follower, on its pads' bodies."""
+    name = m.body(body).name
+    bodies = {body} | ({m.body(name.replace('follower', p)).id for p in ('pad', 'silicone_pad')} if 'follower' in name else set())
+    return [h for h in range(m.ngeom) if m.geom_bodyid[h] in bodies and m.geom_type[h] == mujoco.mjtGeom.mjGEOM_BOX
+            and m.geom_conaffinity[h] == 0 and m.geom_contype[h]]
+
+
 def test_model_edits_persist_across_ogbench_resets_and_match_prepare_model():
     """The CPU ablation (--cpu-model-edits) edits OGBench's compiled model in place after the first reset; later
     seeded resets must keep the edits and give the same start as an unedited env. The gripper boxes contain the
@@ -297,10 +305,9 @@ def test_model_edits_persist_across_ogbench_resets_and_match_prepare_model():
     for g in boxed:  # every hull vertex, placed by OGBench's model, lies in a box of its link, placed by the edited one
         world = pd.geom_xpos[g] + model_edits.hull_vertices(pm, pm.geom_dataid[g]) @ pd.geom_xmat[g].reshape(3, 3).T
         inside = np.zeros(len(world), bool)
-        for h in range(m.body_geomadr[m.geom_bodyid[g]], m.body_geomadr[m.geom_bodyid[g]] + m.body_geomnum[m.geom_bodyid[g]]):
-            if m.geom_type[h] == mujoco.mjtGeom.mjGEOM_BOX and m.geom_contype[h] == m.geom_contype[g]:
-                local = (world - d.geom_xpos[h]) @ d.geom_xmat[h].reshape(3, 3)
-                inside |= (np.abs(local) <= m.geom_size[h] + 1e-7).all(axis=1)
+        for h in _gripper_link_boxes(m, m.geom_bodyid[g]):
+            local = (world - d.geom_xpos[h]) @ d.geom_xmat[h].reshape(3, 3)
+            inside |= (np.abs(local) <= m.geom_size[h] + 1e-7).all(axis=1)
         assert inside.all(), pm.body(pm.geom_bodyid[g]).name
 
     def pairs_with(g):
@@ -319,10 +326,10 @@ def test_model_edits_persist_across_ogbench_resets_and_match_prepare_model():
         model_edits.apply(m, ('no_such_edit',))
 
 
-def test_slab_boxes_contain_the_hull_and_shrink_with_more_slabs():
+def test_hull_boxes_contain_the_hull_and_shrink_with_more_boxes():
     """Every point of the hull (convex combinations of vertices, many across the cut planes) lies in a box; one
     slab is the bounding box; more slabs never add volume and here remove some."""
-    from envs.model_edits import slab_boxes
+    from envs.model_edits import hull_boxes
 
     rng = np.random.default_rng(0)
     vert = rng.normal(size=(300, 3)) * (0.03, 0.01, 0.02)
@@ -330,8 +337,8 @@ def test_slab_boxes_contain_the_hull_and_shrink_with_more_slabs():
     picks = rng.integers(0, len(vert), size=(20000, 4))
     points = np.einsum('nk,nkd->nd', rng.dirichlet(np.ones(4), size=20000), vert[picks])
     volumes = []
-    for n in (1, 2, 3):
-        boxes = slab_boxes(vert, n, cuts=24)
+    for n in (1, 2, 4):
+        boxes = hull_boxes(vert, n, cuts=24)
         assert len(boxes) <= n
         inside = np.zeros(len(points), bool)
         for lo, hi in boxes:
@@ -343,8 +350,8 @@ def test_slab_boxes_contain_the_hull_and_shrink_with_more_slabs():
 
 
 def test_gripper_slab_boxes_contain_the_hulls_collide_in_c_mujoco_and_stay_behind_the_pads():
-    """gripper_meshes_to_slab_boxes: each Robotiq link's mesh becomes two boxes (its own geom and the link's
-    visual geom) that together contain MuJoCo's hull of the mesh; C MuJoCo finds contacts with every box (the
+    """gripper_meshes_to_slab_boxes: each Robotiq link's mesh becomes boxes (its own geom and the visual geoms
+    of its body, and for the followers of their pads) that together contain MuJoCo's hull of the mesh; C MuJoCo finds contacts with every box (the
     visual geoms are missing from the compile-time BVH, so the edit turns the mid phase off); the fingertip
     boxes reach no closer to the other finger than the pads do (finding 34)."""
     from envs import model_edits
@@ -355,10 +362,11 @@ def test_gripper_slab_boxes_contain_the_hulls_collide_in_c_mujoco_and_stay_behin
     m = model_edits.apply(env.unwrapped._model, (model_edits.CYLINDERS_TO_BOXES, model_edits.GRIPPER_MESHES_TO_SLAB_BOXES))
     links = [g for g in range(pm.ngeom) if pm.geom_type[g] == mujoco.mjtGeom.mjGEOM_MESH
              and 'robotiq' in pm.body(pm.geom_bodyid[g]).name and (pm.geom_contype[g] or pm.geom_conaffinity[g])]
-    boxes = {g: [h for h in range(m.ngeom) if m.geom_bodyid[h] == pm.geom_bodyid[g]
-                 and m.geom_type[h] == mujoco.mjtGeom.mjGEOM_BOX and m.geom_conaffinity[h] == 0 and m.geom_contype[h]]
-             for g in links}
-    assert len(links) == 10 and all(len(b) == 2 for b in boxes.values())
+    boxes = {g: _gripper_link_boxes(m, pm.geom_bodyid[g]) for g in links}
+    assert len(links) == 10  # a follower also takes its pads' visual geoms, the other links their own one
+    assert {pm.body(pm.geom_bodyid[g]).name.split('/')[-1]: len(b) for g, b in boxes.items()} == {
+        f'{side}_{link}': 4 if link == 'follower' else 2 for side in ('left', 'right')
+        for link in ('driver', 'coupler', 'spring_link', 'follower')} | {'base_mount': 2, 'base': 2}
     assert m.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_MIDPHASE
     pd, d = mujoco.MjData(pm), mujoco.MjData(m)
     mujoco.mj_kinematics(pm, pd)
@@ -403,8 +411,8 @@ def test_mjx_jax_cube_env_pairs_every_gripper_box_with_the_cube():
     env = registry.make('cube-single-play-singletask-task2-v0', impl='jax')
     m = env.mj_model
     boxes = [g for g in range(m.ngeom) if 'robotiq' in m.body(m.geom_bodyid[g]).name
-             and 'pad' not in m.body(m.geom_bodyid[g]).name and m.geom_contype[g]]
-    assert len(boxes) == 20 and (m.geom_type[boxes] == mujoco.mjtGeom.mjGEOM_BOX).all()
+             and m.geom_contype[g] and not m.geom_conaffinity[g]]
+    assert len(boxes) == 24 and (m.geom_type[boxes] == mujoco.mjtGeom.mjGEOM_BOX).all()
     cube = [g for g in range(m.ngeom) if m.body(m.geom_bodyid[g]).name == 'object_0' and m.geom_contype[g]]
     from mujoco.mjx._src.collision_driver import geom_pairs  # what MJX collides (mujoco-mjx is pinned < 3.18)
 
