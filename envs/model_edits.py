@@ -38,14 +38,12 @@ def apply(m: mujoco.MjModel, edits=JAX_EDITS) -> mujoco.MjModel:
     the boxes take it as their only contype (conaffinity 0), and their partners add it to their conaffinity.
 
     gripper_meshes_to_slab_boxes (what impl='jax' uses since finding 34): the same, but each mesh becomes several
-    boxes that follow its hull more closely. The hull is cut into slabs by planes normal to one axis of a frame;
-    the axis and the cuts (of SLAB_CUTS + 1 evenly spaced planes) minimise the boxes' total volume, and each box
-    bounds the hull's part in its slab (the hull's vertices there and its cross-sections at the slab's planes),
-    so the boxes together still contain the hull. The frame is the mesh's principal frame or its body's frame,
-    whichever gives less volume, except for the followers (the fingertips), whose boxes are aligned with the
-    pads they carry, so that they cannot reach past the pads' grasp faces. A compiled MjModel cannot gain geoms,
-    so the extra boxes take over the visual-only geoms of the same body (every Robotiq link has one; MJX renders
-    nothing): two boxes per link.
+    boxes that together contain its hull and follow it more closely (hull_boxes: greedy cuts of the hull). The
+    frame is the mesh's principal frame or its body's frame, whichever gives less volume, except for the
+    followers (the fingertips), whose boxes are aligned with the pads they carry, so that they cannot reach past
+    the pads' grasp faces. A compiled MjModel cannot gain geoms, so the extra boxes take over visual-only geoms
+    (MJX renders nothing): each link's own one, and for a follower also its pads' two: two boxes per link, four
+    per follower.
 
     gripper_meshes_off (impl='jax' before finding 31, kept for the ablation): those meshes stop colliding at all,
     which made cube-double task 4 far easier than in OGBench (finding 30)."""
@@ -55,6 +53,8 @@ def apply(m: mujoco.MjModel, edits=JAX_EDITS) -> mujoco.MjModel:
     if len(set(edits) & set(GRIPPER_EDITS)) > 1:
         raise ValueError(f'at most one of {list(GRIPPER_EDITS)}, got {sorted(set(edits) & set(GRIPPER_EDITS))}')
     boxed = []
+    d = mujoco.MjData(m)
+    mujoco.mj_kinematics(m, d)  # body poses, for the pads' frames and boxes on welded bodies (geom edits keep them)
     spare = {b: [g for g in range(m.body_geomadr[b], m.body_geomadr[b] + m.body_geomnum[b])
                  if not (m.geom_contype[g] or m.geom_conaffinity[g])] for b in range(m.nbody)}
     meshes = {m.geom_bodyid[g] for g in range(m.ngeom) if m.geom_type[g] == mujoco.mjtGeom.mjGEOM_MESH
@@ -84,11 +84,11 @@ def apply(m: mujoco.MjModel, edits=JAX_EDITS) -> mujoco.MjModel:
                 body = m.geom_bodyid[g]
                 targets = [g] + spare[body]
                 vert = hull_vertices(m, m.geom_dataid[g]) @ _geom_rotation(m, g).T + m.geom_pos[g]  # body frame
-                frames = _pad_frames(m, body) or [_geom_rotation(m, g), np.eye(3)]
+                frames = _pad_frames(m, d, body) or [_geom_rotation(m, g), np.eye(3)]
                 boxes, frame = min(((hull_boxes(vert @ r, len(targets)), r) for r in frames),
                                    key=lambda bf: sum(np.prod(hi - lo) for lo, hi in bf[0]))
                 spare[body] = targets[len(boxes):]
-                boxed += _mesh_to_boxes(m, g, targets[:len(boxes)], boxes, frame, body_frame=True)
+                boxed += _mesh_to_boxes(m, g, targets[:len(boxes)], boxes, frame, body_poses=d)
     if boxed:
         _collide_outside_robot(m, boxed)
     if any(m.geom_bodyid[g] >= 0 and g not in _bvh_geoms(m, m.geom_bodyid[g]) for g in boxed):
@@ -192,12 +192,11 @@ def _geom_rotation(m: mujoco.MjModel, g: int) -> np.ndarray:
     return r.reshape(3, 3)
 
 
-def _pad_frames(m: mujoco.MjModel, body: int) -> list[np.ndarray]:
+def _pad_frames(m: mujoco.MjModel, d: mujoco.MjData, body: int) -> list[np.ndarray]:
     """The orientation, in `body`'s frame, of a pad box rigidly attached to it (the followers carry the pads), or
     none. A follower boxed in its mesh's principal frame reaches about 5 mm past the pads' grasp faces and takes
-    the cube's contacts from them; aligned with the pads, its boxes reach no further than its hull (finding 34)."""
-    d = mujoco.MjData(m)
-    mujoco.mj_kinematics(m, d)
+    the cube's contacts from them; aligned with the pads, its boxes reach no further than its hull (finding 34).
+    d holds the body poses (mj_kinematics)."""
     for h in range(m.ngeom):
         b = m.geom_bodyid[h]
         if (b != body and m.body_weldid[b] == m.body_weldid[body] and 'pad' in m.body(b).name
@@ -207,18 +206,16 @@ def _pad_frames(m: mujoco.MjModel, body: int) -> list[np.ndarray]:
 
 
 def _mesh_to_boxes(m: mujoco.MjModel, mesh_geom: int, targets: list[int], boxes, frame: np.ndarray,
-                   body_frame: bool = False) -> list[int]:
+                   body_poses: mujoco.MjData | None = None) -> list[int]:
     """Turn the geoms `targets` (the mesh geom first, then visual-only geoms of bodies welded to its own) into the
-    boxes (lo, hi),
-    with the mesh geom's contact parameters. The boxes are given in coordinates x_f with x = frame @ x_f, x in the
-    body frame (body_frame) or else in the mesh geom's frame, whose rotation `frame` then is."""
-    pos = np.zeros(3) if body_frame else m.geom_pos[mesh_geom].copy()
-    quat = np.zeros(4)
-    mujoco.mju_mat2Quat(quat, np.asarray(frame, np.float64).ravel())
-    if not body_frame:
-        quat = m.geom_quat[mesh_geom].copy()  # the frame itself, exactly
-    d = mujoco.MjData(m)
-    mujoco.mj_kinematics(m, d)  # a target on another body welded to the mesh's: place it through the world pose
+    boxes (lo, hi), with the mesh geom's contact parameters. The boxes are given in coordinates x_f with
+    x = frame @ x_f: x in the mesh's body frame when `body_poses` (mj_kinematics data, to place targets on other
+    bodies) is given, else in the mesh geom's frame, whose rotation `frame` then is."""
+    if body_poses is None:
+        pos, quat = m.geom_pos[mesh_geom].copy(), m.geom_quat[mesh_geom].copy()  # the frame itself, exactly
+    else:
+        pos, quat = np.zeros(3), np.zeros(4)
+        mujoco.mju_mat2Quat(quat, np.asarray(frame, np.float64).ravel())
     home = m.geom_bodyid[mesh_geom]
     for g, (lo, hi) in zip(targets, boxes):
         center, half = (lo + hi) / 2, (hi - lo) / 2
@@ -229,9 +226,10 @@ def _mesh_to_boxes(m: mujoco.MjModel, mesh_geom: int, targets: list[int], boxes,
         m.geom_dataid[g] = -1
         m.geom_pos[g] = pos + frame @ center
         m.geom_quat[g] = quat
-        if m.geom_bodyid[g] != home:
-            r_home, r_own = d.xmat[home].reshape(3, 3), d.xmat[m.geom_bodyid[g]].reshape(3, 3)
-            m.geom_pos[g] = r_own.T @ (d.xpos[home] + r_home @ m.geom_pos[g] - d.xpos[m.geom_bodyid[g]])
+        if m.geom_bodyid[g] != home:  # a body welded to the mesh's: place the box through the world poses
+            d, own = body_poses, m.geom_bodyid[g]
+            r_home, r_own = d.xmat[home].reshape(3, 3), d.xmat[own].reshape(3, 3)
+            m.geom_pos[g] = r_own.T @ (d.xpos[home] + r_home @ m.geom_pos[g] - d.xpos[own])
             mujoco.mju_mat2Quat(m.geom_quat[g], (r_own.T @ r_home @ frame).ravel())
         m.geom_sameframe[g] = mujoco.mjtSameFrame.mjSAMEFRAME_NONE  # else kinematics ignores geom_pos
         m.geom_size[g] = half
