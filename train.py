@@ -50,6 +50,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument('--normalize-q-loss', type=parse_bool, help='divide L_Q by mean |Q| (default false)')
     p.add_argument('--compute-dtype', choices=['float32', 'bfloat16'],
                    help='network activations/matmuls (default float32; bfloat16 is faster on GPUs, see docs/benchmarks.md)')
+    p.add_argument('--fused-critic-pass', type=parse_bool,
+                   help='one online-critic pass for the critic loss and L_Q, same gradients (default false; docs/benchmarks.md)')
     p.add_argument('--dataset-dir', help='where OGBench dataset files are (default ~/.ogbench/data)')
     p.add_argument('--generate-missing', action='store_true', help='generate a missing dataset with OGBench oracles')
     p.add_argument('--run-dir', help='output folder (default runs/<env>-<time>)')
@@ -74,6 +76,7 @@ def make_config(args, base=None):
     agent_overrides = {
         'batch_size': args.batch_size, 'lr': args.lr, 'discount': args.discount, 'flow_steps': args.flow_steps,
         'actor_q_agg': args.actor_q_agg, 'normalize_q_loss': args.normalize_q_loss, 'compute_dtype': args.compute_dtype,
+        'fused_critic_pass': args.fused_critic_pass,
         'hidden_dims': tuple(args.hidden_dims) if args.hidden_dims else None,
         'target_flow_steps': args.target_flow_steps if args.target_flow_steps is not None else args.flow_steps,
     }

@@ -116,6 +116,7 @@ def main() -> int:
     p.add_argument('--unroll', type=int, default=1, help='lax.scan unroll of the training chunk')
     p.add_argument('--matmul-precision', default=None, help="jax_default_matmul_precision (e.g. tensorfloat32)")
     p.add_argument('--compute-dtype', default='float32', choices=['float32', 'bfloat16'])
+    p.add_argument('--fused-critic-pass', action='store_true', help='VGFMConfig.fused_critic_pass: one online-critic pass for both losses')
     p.add_argument('--prng', default=None, help="jax_default_prng_impl (e.g. rbg)")
     p.add_argument('--profile', help='write a perfetto trace of the first --seeds value here')
     p.add_argument('--json', help='append the rows here (JSON lines)')
@@ -125,7 +126,8 @@ def main() -> int:
         jax.config.update('jax_default_prng_impl', args.prng)
     if args.matmul_precision:
         jax.config.update('jax_default_matmul_precision', args.matmul_precision)
-    cfg = VGFMConfig(hidden_dims=tuple(args.hidden), target_flow_steps=args.target_flow_steps, compute_dtype=args.compute_dtype)
+    cfg = VGFMConfig(hidden_dims=tuple(args.hidden), target_flow_steps=args.target_flow_steps, compute_dtype=args.compute_dtype,
+                     fused_critic_pass=args.fused_critic_pass)
     agent = VGFM(cfg, obs_dim=28, action_dim=5)
     data = synthetic_data(args.dataset_size, 28, 5)
     device = jax.devices()[0]

@@ -128,3 +128,20 @@ def test_update_moves_targets_by_polyak(agent, state):
                                    jax.tree_util.tree_leaves(state.target_critic_params)):
         np.testing.assert_allclose(t_new, tau * c_new + (1 - tau) * t_old, rtol=1e-5, atol=1e-7)
     assert all(np.isfinite(float(v)) for v in info.values())
+
+
+def test_fused_critic_pass_gives_the_two_passes_gradients(agent, state):
+    """One critic pass over [(s, a); (s, a_hat)]: L_Q must not leak into the critic's gradient, and the actor's
+    gradient through Q(s, a_hat) must be intact (the state's critic is trained, so Q is not flat)."""
+    fused = VGFM(agent.config.replace(fused_critic_pass=True), OBS, ACT)
+    batch, key = _batch(jax.random.PRNGKey(20)), jax.random.PRNGKey(21)
+    update = jax.jit(agent.update)
+    trained = state
+    for i in range(20):
+        trained, _ = update(trained, _batch(jax.random.PRNGKey(30 + i)), jax.random.PRNGKey(50 + i))
+    actor0, critic0, info0 = jax.jit(agent.gradients)(trained, batch, key)
+    actor1, critic1, info1 = jax.jit(fused.gradients)(trained, batch, key)
+    for g0, g1 in ((actor0, actor1), (critic0, critic1)):
+        jax.tree_util.tree_map(lambda a, b: np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-6 * float(jnp.abs(a).max())), g0, g1)
+    for name in info0:
+        np.testing.assert_allclose(info1[name], info0[name], rtol=1e-6)

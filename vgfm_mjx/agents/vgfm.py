@@ -11,6 +11,7 @@ Everything here is a pure function of one *member* (one seed/alpha/task); the tr
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Any
 
 import flax.linen as nn
@@ -41,6 +42,9 @@ class VGFMConfig:
     normalize_q_loss: bool = False  # divide L_Q by stop_grad(mean |Q|) (TD3+BC's lambda); paper: off
     clip_actor_actions: bool = True  # clip a_hat to [-1, 1] before the critic in L_Q (as FQL does)
     compute_dtype: str = 'float32'  # activations/matmuls of both networks; 'bfloat16' is a speed option
+    # One online-critic pass over the rows (s, a) of L_critic and (s, a_hat) of L_Q instead of two. The weight
+    # gradients come from the first rows only, so the gradients are those of the two passes (up to rounding).
+    fused_critic_pass: bool = False
 
     def replace(self, **kwargs) -> 'VGFMConfig':
         return dataclasses.replace(self, **kwargs)
@@ -98,6 +102,62 @@ class QEnsemble(nn.Module):
         )
         q = ensemble(self.hidden_dims, 1, self.layer_norm, self.dtype)(jnp.concatenate([obs, actions], axis=-1))
         return q[..., 0]
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2,))
+def _matmul_param_rows(x, kernel, n: int):
+    """x @ kernel (rows, in) x (in, out), as nn.Dense computes it; kernel's gradient comes from the first n rows."""
+    return jax.lax.dot_general(x, kernel, (((x.ndim - 1,), (0,)), ((), ())))
+
+
+def _matmul_param_rows_fwd(x, kernel, n):
+    return _matmul_param_rows(x, kernel, n), (x, kernel)
+
+
+def _matmul_param_rows_bwd(n, res, dy):
+    x, kernel = res
+    return dy @ kernel.T, x[:n].T @ dy[:n]
+
+
+_matmul_param_rows.defvjp(_matmul_param_rows_fwd, _matmul_param_rows_bwd)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(1, 2))
+def _param_rows(p, rows: int, n: int):
+    """p broadcast to `rows` rows; only the first n send gradients back to p."""
+    return jnp.broadcast_to(p, (rows,) + p.shape)
+
+
+def _param_rows_fwd(p, rows, n):
+    return _param_rows(p, rows, n), None
+
+
+def _param_rows_bwd(rows, n, _, ct):
+    return (ct[:n].sum(axis=0),)
+
+
+_param_rows.defvjp(_param_rows_fwd, _param_rows_bwd)
+
+
+def _mlp_param_rows(params, x, n: int, depth: int, layer_norm: bool, dtype):
+    """MLP.apply on 2-d x, op for op, except that the parameter gradients come from the first n rows only
+    (the input gradient from all). Epsilon and float32 statistics are nn.LayerNorm's defaults."""
+    rows = x.shape[0]
+
+    def dense(x, p):
+        x, kernel, bias = (jnp.asarray(v, dtype) for v in (x, p['kernel'], p['bias']))
+        return _matmul_param_rows(x, kernel, n) + _param_rows(bias, rows, n)
+
+    for i in range(depth):
+        x = nn.gelu(dense(x, params[f'Dense_{i}']))
+        if layer_norm:
+            p = params[f'LayerNorm_{i}']
+            x32 = x.astype(jnp.promote_types(dtype, jnp.float32))
+            mean = x32.mean(-1, keepdims=True)
+            var = jnp.maximum(0.0, jnp.square(x32).mean(-1, keepdims=True) - jnp.square(mean))
+            mul = jax.lax.rsqrt(var + 1e-6) * _param_rows(p['scale'], rows, n)
+            x = jnp.asarray((x - mean) * mul + _param_rows(p['bias'], rows, n), dtype)
+    return dense(x, params[f'Dense_{depth}']).astype(jnp.float32)
 
 
 class TrainState(flax.struct.PyTreeNode):
@@ -190,18 +250,33 @@ class VGFM:
     def q_values(self, critic_params, obs, actions):
         return self.critic.apply({'params': critic_params}, obs, actions)
 
+    def q_values_param_rows(self, critic_params, obs, actions, n: int):
+        """q_values on 2-d inputs whose critic-parameter gradients come from the first n rows only."""
+        cfg = self.config
+        x = jnp.concatenate([obs, actions], axis=-1)
+        mlp = functools.partial(_mlp_param_rows, x=x, n=n, depth=len(cfg.hidden_dims), layer_norm=cfg.critic_layer_norm,
+                                dtype=cfg.compute_dtype)
+        return jax.vmap(mlp)(critic_params['VmapMLP_0'])[..., 0]
+
     # ------------------------------------------------------------------------------------ losses
-    def critic_loss(self, critic_params, state: TrainState, batch: Batch, key):
+    def td_target(self, state: TrainState, batch: Batch, key):
+        """r + gamma * mask * min_i Q_target_i(s', pi(s')), pi(s') sampled with target_flow_steps Euler steps."""
         cfg = self.config
         next_actions = self.sample_actions(state.actor_params, batch.next_observations, key, cfg.target_flow_steps)
         next_q = self.q_values(state.target_critic_params, batch.next_observations, next_actions).min(axis=0)
-        target_q = batch.rewards + cfg.discount * batch.masks * next_q
-        q = self.q_values(critic_params, batch.observations, batch.actions)
-        loss = jnp.square(q - jax.lax.stop_gradient(target_q)).mean()
+        return jax.lax.stop_gradient(batch.rewards + cfg.discount * batch.masks * next_q)
+
+    @staticmethod
+    def _critic_loss_from(q, target_q):
+        loss = jnp.square(q - target_q).mean()
         return loss, {'critic/loss': loss, 'critic/q_mean': q.mean(), 'critic/target_q_mean': target_q.mean()}
 
-    def actor_loss(self, actor_params, state: TrainState, batch: Batch, key):
-        cfg = self.config
+    def critic_loss(self, critic_params, state: TrainState, batch: Batch, key):
+        q = self.q_values(critic_params, batch.observations, batch.actions)
+        return self._critic_loss_from(q, self.td_target(state, batch, key))
+
+    def _actor_prediction(self, actor_params, batch: Batch, key):
+        """a_hat at one random flow time, the FM loss, and the actions that L_Q feeds to the critic."""
         k_noise, k_time = jax.random.split(key)
         a1 = batch.actions
         a0 = jax.random.normal(k_noise, a1.shape)
@@ -209,9 +284,11 @@ class VGFM:
         at = (1.0 - t) * a0 + t * a1
         a_hat = self.predict(actor_params, batch.observations, at, t)
         fm_loss = jnp.square(self.fm_residual(a_hat, a1, t)).mean()  # mean over batch and dims (FQL's reduction)
+        q_actions = jnp.clip(a_hat, -1.0, 1.0) if self.config.clip_actor_actions else a_hat
+        return q_actions, fm_loss
 
-        q_actions = jnp.clip(a_hat, -1.0, 1.0) if cfg.clip_actor_actions else a_hat
-        qs = self.q_values(state.critic_params, batch.observations, q_actions)  # critic is not updated here
+    def _actor_loss_from(self, qs, fm_loss, alpha):
+        cfg = self.config
         if cfg.actor_q_agg == 'mean':
             q = qs.mean(axis=0)
         elif cfg.actor_q_agg == 'min':
@@ -223,16 +300,43 @@ class VGFM:
         q_loss = -q.mean()
         if cfg.normalize_q_loss:
             q_loss = q_loss / jax.lax.stop_gradient(jnp.abs(q).mean() + 1e-6)
-        loss = state.alpha * fm_loss + q_loss
+        loss = alpha * fm_loss + q_loss
         return loss, {'actor/loss': loss, 'actor/fm_loss': fm_loss, 'actor/q_loss': q_loss, 'actor/q': q.mean()}
 
-    # ------------------------------------------------------------------------------------ update
-    def update(self, state: TrainState, batch: Batch, key) -> tuple[TrainState, dict]:
-        """One gradient step of critic and actor from the same state (FQL's joint update order)."""
+    def actor_loss(self, actor_params, state: TrainState, batch: Batch, key):
+        q_actions, fm_loss = self._actor_prediction(actor_params, batch, key)
+        qs = self.q_values(state.critic_params, batch.observations, q_actions)  # critic is not updated here
+        return self._actor_loss_from(qs, fm_loss, state.alpha)
+
+    def fused_losses(self, params, state: TrainState, batch: Batch, key):
+        """critic_loss + actor_loss with one online-critic pass over [(s, a); (s, a_hat)]; the gradient with
+        respect to (actor_params, critic_params) equals the two losses' own gradients (fused_critic_pass)."""
+        actor_params, critic_params = params
         k_critic, k_actor = jax.random.split(key)
+        target_q = self.td_target(state, batch, k_critic)
+        q_actions, fm_loss = self._actor_prediction(actor_params, batch, k_actor)
+        n = batch.actions.shape[0]
+        obs = jnp.concatenate([batch.observations, batch.observations])
+        qs = self.q_values_param_rows(critic_params, obs, jnp.concatenate([batch.actions, q_actions]), n)
+        critic_loss, critic_info = self._critic_loss_from(qs[:, :n], target_q)
+        actor_loss, actor_info = self._actor_loss_from(qs[:, n:], fm_loss, state.alpha)
+        return critic_loss + actor_loss, {**critic_info, **actor_info}
+
+    # ------------------------------------------------------------------------------------ update
+    def gradients(self, state: TrainState, batch: Batch, key):
+        """(actor_grads, critic_grads, metrics) of one step: critic and actor losses from the same state."""
+        k_critic, k_actor = jax.random.split(key)
+        if self.config.fused_critic_pass:
+            (actor_grads, critic_grads), info = jax.grad(self.fused_losses, has_aux=True)(
+                (state.actor_params, state.critic_params), state, batch, key)
+            return actor_grads, critic_grads, info
         critic_grads, critic_info = jax.grad(self.critic_loss, has_aux=True)(state.critic_params, state, batch, k_critic)
         actor_grads, actor_info = jax.grad(self.actor_loss, has_aux=True)(state.actor_params, state, batch, k_actor)
+        return actor_grads, critic_grads, {**critic_info, **actor_info}
 
+    def update(self, state: TrainState, batch: Batch, key) -> tuple[TrainState, dict]:
+        """One gradient step of critic and actor from the same state (FQL's joint update order)."""
+        actor_grads, critic_grads, info = self.gradients(state, batch, key)
         critic_updates, critic_opt_state = self.critic_tx.update(critic_grads, state.critic_opt_state)
         critic_params = optax.apply_updates(state.critic_params, critic_updates)
         actor_updates, actor_opt_state = self.actor_tx.update(actor_grads, state.actor_opt_state)
@@ -247,4 +351,4 @@ class VGFM:
             actor_opt_state=actor_opt_state,
             critic_opt_state=critic_opt_state,
         )
-        return new_state, {**critic_info, **actor_info}
+        return new_state, info
