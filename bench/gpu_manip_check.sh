@@ -47,6 +47,13 @@ if [ ! -d /tmp/site/warp ] && [ -f $HOME/warp/SHA256 ] && [ "$(ls $HOME/warp/par
     && python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target /tmp/site "$HOME/warp/$(cat $HOME/warp/NAME)" \
     && echo "warp-lang installed from $HOME/warp"
 fi
+# Or the CUDA-only warp-lang of bench/warp_slim.sh in two parts, carried [.whl, .warpslim1] then [.warpslim2, .dmc]:
+# each call copies its part to $HOME/warpslim, and the call that completes the pair unpacks it into /tmp/site.
+for d in .warpslim?; do [ -d "$d" ] && mkdir -p $HOME/warpslim && cp "$d"/* $HOME/warpslim/; done
+if [ ! -d /tmp/site/warp ] && [ -f $HOME/warpslim/SHA256 ] && [ -f $HOME/warpslim/part.00 ] && [ -f $HOME/warpslim/part.01 ]; then
+  (cd $HOME/warpslim && cat part.00 part.01 > warp_slim.tar.xz && echo "$(cat SHA256)  warp_slim.tar.xz" | sha256sum -c --quiet) \
+    && mkdir -p /tmp/site && tar xJf $HOME/warpslim/warp_slim.tar.xz -C /tmp/site && echo "warp-lang (CUDA only) unpacked from $HOME/warpslim"
+fi
 # Warp compiles a model's kernels on their first launch (cube-single: about 250 s on an H100) and caches them on
 # disk. WARP_CACHE_PATH keeps that cache in one place: SAVE_WARP_CACHE=1 tars it into $OUT/warp_cache.tgz at the
 # end, and a tarball carried in .warpcache/ (git-ignored) is unpacked first, so a fresh machine skips the builds.

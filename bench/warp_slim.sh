@@ -1,0 +1,30 @@
+#!/usr/bin/env bash
+# A CUDA-only warp-lang in two parts, so that MuJoCo Warp reaches the device machine in two back-to-back calls
+# instead of three: carry [.whl, .warpslim1], then [.warpslim2, .dmc]. The wheel that split-warp.sh left in
+# .warp1..3 is unpacked without warp-clang.so (LLVM, used only to compile kernels for the CPU device; Warp loads
+# it only if present, context.py) and without its examples and tests, and packed with xz (149 MB wheel ->
+# about 83 MB). The first part is cut to fit beside .whl, the second beside .dmc. bench/gpu_manip_check.sh
+# collects the parts in $HOME/warpslim and unpacks them into /tmp/site once both are there (SHA256 checked).
+# Run from the repository root after split-warp.sh, warp_parts.sh, gpu-wheels.sh and dm_control_slim.sh.
+set -euo pipefail
+limit=$((64 * 1024 * 1024))
+tree=$(git ls-files -z | du -cb --files0-from=- | tail -1 | cut -f1)
+room=$((limit - tree - 2 * 1000 * 1000))  # what one call can carry besides the tree (2 MB spare for untracked files)
+name=$(cat .warp1/NAME)
+tmp=$(mktemp -d)
+trap 'rm -rf "$tmp"' EXIT
+cat $(ls .warp*/part.* | sort -t/ -k2) > "$tmp/$name"
+(cd "$tmp" && echo "$(cat "$OLDPWD"/.warp3/SHA256)  $name" | sha256sum -c --quiet)
+mkdir "$tmp/x" && (cd "$tmp/x" && unzip -q "../$name")
+tar cf - -C "$tmp/x" --exclude=warp/bin/warp-clang.so --exclude=warp/examples --exclude=warp/tests . \
+  | xz -T2 -6 > "$tmp/warp_slim.tar.xz"
+size=$(stat -c %s "$tmp/warp_slim.tar.xz")
+first=$((room - $(du -sb .whl | cut -f1))); second=$((size - first))
+[ $second -le $((room - $(du -sb .dmc | cut -f1))) ] \
+  || { echo "$size bytes do not fit in two calls beside .whl and .dmc" >&2; exit 1; }
+rm -rf .warpslim1 .warpslim2 && mkdir .warpslim1 .warpslim2
+dd if="$tmp/warp_slim.tar.xz" of=.warpslim1/part.00 bs=1M iflag=count_bytes count=$first status=none
+dd if="$tmp/warp_slim.tar.xz" of=.warpslim2/part.01 bs=1M iflag=skip_bytes skip=$first status=none
+sha256sum "$tmp/warp_slim.tar.xz" | cut -d' ' -f1 > .warpslim2/SHA256
+cat .warpslim1/part.00 .warpslim2/part.01 | sha256sum | grep -q "^$(cat .warpslim2/SHA256) " || { echo "parts differ" >&2; exit 1; }
+du -sb .whl .warpslim1 .warpslim2 .dmc
