@@ -27,9 +27,9 @@ def main(argv=None) -> int:
     p.add_argument('--eval-workers', type=int, help='processes for the cpu backend (default: all cores)')
     p.add_argument('--eval-max-envs', type=int,
                    help="cpu backend: OGBench envs alive at once (default: the run's setting, else half the free memory)")
-    p.add_argument('--eval-mjx-impl', choices=['jax', 'warp'],
+    p.add_argument('--eval-mjx-impl', choices=['auto', 'jax', 'warp'],
                    help="mjx backend: MJX-JAX in float64 or MuJoCo Warp in float32 (pip install -e '.[warp]'; "
-                        "docs/parity.md); default: the run's setting")
+                        "docs/parity.md); auto: Warp on a GPU where warp-lang is installed; default: the run's setting")
     p.add_argument('--out-dir', help='where to write results (default: a new folder under RUN_DIR/eval/)')
     args = p.parse_args(argv)
 

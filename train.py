@@ -37,8 +37,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument('--eval-workers', type=int, help='processes for the cpu backend (default: all cores)')
     p.add_argument('--eval-max-envs', type=int,
                    help='cpu backend: OGBench envs alive at once, reused for further episodes (default: what half the free memory holds)')
-    p.add_argument('--eval-mjx-impl', choices=['jax', 'warp'],
-                   help="mjx backend: MJX-JAX in float64 (default) or MuJoCo Warp in float32 (pip install -e '.[warp]'; docs/parity.md)")
+    p.add_argument('--eval-mjx-impl', choices=['auto', 'jax', 'warp'],
+                   help="mjx backend: MJX-JAX in float64 or MuJoCo Warp in float32 (pip install -e '.[warp]'; docs/parity.md); "
+                        "default auto: Warp on a GPU where warp-lang is installed, else JAX")
     p.add_argument('--flow-steps', type=int, help="T, Euler steps at evaluation (default: the group's preset)")
     p.add_argument('--target-flow-steps', type=int, help='T for the TD-target actions (default: = --flow-steps)')
     p.add_argument('--log-interval', type=int, help='gradient steps per compiled chunk / log row (default 1000)')

@@ -50,12 +50,13 @@ class UnknownEnvError(ValueError):
     pass
 
 
-# Ports with measured closed-loop success parity whose GPU sweep beats the lockstep cpu backend; only these are
-# the default evaluation backend ('auto'). cube-single has its parity (docs/parity.md, finding 27), but its mjx
-# sweep is 2.3x slower than the cpu backend on a 16-core H100 machine (docs/benchmarks.md, session 8). For
-# locomotion no goal-reaching policy exists to measure success parity; there MJX-JAX is 1.7x faster than the cpu
-# backend and MuJoCo Warp (the optional `warp` extra, --eval-mjx-impl warp) 9-11x (session 12).
-DEFAULT_READY: set[str] = set()
+# Ports and MJX impls with measured closed-loop success parity whose GPU sweep beats the lockstep cpu backend;
+# only these are the default evaluation backend ('auto'), e.g. {'cube-single-play': ('warp',)}. cube-single on
+# MJX-JAX has its parity (docs/parity.md, finding 27), but its sweep is 2.3x slower than the cpu backend on a
+# 16-core H100 machine (docs/benchmarks.md, session 8); on MuJoCo Warp its sweep is 6.9x faster (session 13) and
+# its closed-loop parity is being measured (finding 36). For locomotion no goal-reaching policy exists to measure
+# success parity; there MJX-JAX is 1.7x faster than the cpu backend and MuJoCo Warp 9-11x (session 12).
+DEFAULT_READY: dict[str, tuple[str, ...]] = {}
 
 
 def known_env_ids() -> list[str]:
@@ -83,9 +84,9 @@ def has_port(env_id: str) -> bool:
     return _dataset(env_id) is not None
 
 
-def default_ready(env_id: str) -> bool:
-    """Whether 'auto' should evaluate `env_id` in MJX (a port with measured speed and success parity)."""
-    return _dataset(env_id) in DEFAULT_READY
+def default_ready(env_id: str, impl: str) -> bool:
+    """Whether 'auto' should evaluate `env_id` in MJX with `impl` (measured speed and success parity)."""
+    return impl in DEFAULT_READY.get(_dataset(env_id), ())
 
 
 def make(env_id: str, **kwargs):

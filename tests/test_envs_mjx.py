@@ -31,6 +31,29 @@ def test_resolve_backend():
         make_backend('mjx', ['puzzle-3x3-play-singletask-task1-v0'], 1)
 
 
+def test_auto_picks_warp_on_a_gpu_only_where_its_parity_is_measured(monkeypatch):
+    import importlib.util
+
+    from vgfm_mjx import evaluation
+
+    monkeypatch.setattr(evaluation.jax, 'default_backend', lambda: 'gpu')
+    monkeypatch.setattr(registry, 'DEFAULT_READY', {'cube-single-play': ('warp',)})
+    real_find_spec = importlib.util.find_spec
+    for warp_installed in (True, False):
+        monkeypatch.setattr(importlib.util, 'find_spec',
+                            lambda name, *a: (object() if warp_installed else None) if name == 'warp' else real_find_spec(name, *a))
+        impl = 'warp' if warp_installed else 'jax'
+        assert evaluation.resolve_mjx_impl('auto') == impl
+        assert evaluation.resolve_mjx_impl('jax') == 'jax'
+        expected = 'mjx' if warp_installed else 'cpu'  # default-ready on Warp only
+        assert evaluation.resolve_backend('auto', 'cube-single-play-singletask-task2-v0') == expected
+        assert evaluation.resolve_backend('auto', 'cube-single-play-singletask-task2-v0', 'jax') == 'cpu'
+        assert evaluation.resolve_backend('auto', 'scene-play-singletask-task2-v0', 'warp') == 'cpu'
+        assert evaluation.resolve_backend('auto', 'antmaze-large-navigate-singletask-v0') == 'cpu'
+    with pytest.raises(ValueError, match='unknown MJX impl'):
+        evaluation.resolve_mjx_impl('cuda')
+
+
 def test_warp_backend_without_warp_lang_says_how_to_install_it():
     import importlib.util
 
@@ -98,19 +121,6 @@ def test_mjx_backend_rolls_out_members_and_flow_steps(cube_env):
     for r in res.values():
         assert r['success'].shape == (2, 2) and r['length'].shape == (2, 2)
         assert (r['length'] == 3).all() and (r['success'] == 0).all()
-
-
-def test_auto_uses_mjx_only_for_default_ready_ports_on_a_gpu(monkeypatch):
-    import jax
-
-    from vgfm_mjx.evaluation import resolve_backend
-
-    env_id = 'cube-single-play-singletask-task2-v0'
-    monkeypatch.setattr(jax, 'default_backend', lambda: 'gpu')
-    assert resolve_backend('auto', env_id) == 'cpu'  # a port, but not default-ready
-    monkeypatch.setattr(registry, 'DEFAULT_READY', {'cube-single-play'})
-    assert resolve_backend('auto', env_id) == 'mjx'
-    assert resolve_backend('auto', 'antmaze-large-navigate-singletask-v0') == 'cpu'
 
 
 def test_task_number():

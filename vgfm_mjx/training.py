@@ -42,7 +42,8 @@ class RunConfig:
     eval_backend: str = 'auto'  # 'auto' | 'cpu' | 'mjx' (vgfm_mjx.evaluation.resolve_backend)
     eval_workers: int | None = None
     eval_max_envs: int | None = None  # cpu backend: OGBench envs alive at once (default: half the free memory)
-    eval_mjx_impl: str = 'jax'  # mjx backend: 'jax' (float64) or 'warp' (MuJoCo Warp, float32; needs warp-lang)
+    eval_mjx_impl: str = 'auto'  # mjx backend: 'jax' (float64), 'warp' (MuJoCo Warp, float32; needs warp-lang) or
+    # 'auto' (Warp on a GPU where warp-lang is installed, else JAX; vgfm_mjx.evaluation.resolve_mjx_impl)
     dataset_dir: str | None = None
     agent: VGFMConfig = VGFMConfig()
 

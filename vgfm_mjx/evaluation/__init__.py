@@ -10,6 +10,7 @@ run for fixed members and episode count and offers
 from __future__ import annotations
 
 import functools
+import importlib.util
 
 import jax
 import numpy as np
@@ -17,31 +18,46 @@ import numpy as np
 BACKENDS = ('auto', 'cpu', 'mjx')
 
 
-def resolve_backend(name: str, env_id: str) -> str:
-    """'auto' -> 'mjx' when JAX runs on a GPU and the environment's MJX port is default-ready (success parity
-    measured, and faster than the cpu backend on the GPU machine; envs.registry.DEFAULT_READY), else 'cpu'."""
+MJX_IMPLS = ('auto', 'jax', 'warp')
+
+
+def resolve_mjx_impl(impl: str) -> str:
+    """'auto' -> 'warp' (MuJoCo Warp: OGBench's meshes, float32) when JAX runs on a GPU and warp-lang is
+    installed, else 'jax' (float64; the path that runs on CPUs)."""
+    if impl not in MJX_IMPLS:
+        raise ValueError(f'unknown MJX impl {impl!r}; choose one of {MJX_IMPLS}')
+    if impl != 'auto':
+        return impl
+    return 'warp' if jax.default_backend() == 'gpu' and importlib.util.find_spec('warp') is not None else 'jax'
+
+
+def resolve_backend(name: str, env_id: str, mjx_impl: str = 'auto') -> str:
+    """'auto' -> 'mjx' when JAX runs on a GPU and the environment's MJX port is default-ready with the resolved
+    impl (success parity measured, and faster than the cpu backend on the GPU machine; envs.registry.DEFAULT_READY),
+    else 'cpu'."""
     if name not in BACKENDS:
         raise ValueError(f'unknown eval backend {name!r}; choose one of {BACKENDS}')
     if name != 'auto':
         return name
     from envs import registry
 
-    return 'mjx' if registry.default_ready(env_id) and jax.default_backend() == 'gpu' else 'cpu'
+    ready = registry.default_ready(env_id, resolve_mjx_impl(mjx_impl))
+    return 'mjx' if ready and jax.default_backend() == 'gpu' else 'cpu'
 
 
 def make_backend(name: str, env_ids: list[str], episodes: int, workers: int | None = None,
-                 max_envs: int | None = None, progress: bool = True, mjx_impl: str = 'jax'):
-    """workers and max_envs (OGBench envs alive at once) are the cpu backend's, mjx_impl ('jax' or 'warp',
-    each in its default precision) the mjx backend's. Both show a progress bar of finished episodes unless `progress` is
+                 max_envs: int | None = None, progress: bool = True, mjx_impl: str = 'auto'):
+    """workers and max_envs (OGBench envs alive at once) are the cpu backend's, mjx_impl ('auto', 'jax' or
+    'warp', each in its default precision; resolve_mjx_impl) the mjx backend's. Both show a progress bar of finished episodes unless `progress` is
     False."""
-    name = resolve_backend(name, env_ids[0])
+    name = resolve_backend(name, env_ids[0], mjx_impl)
     if name == 'cpu':
         from vgfm_mjx.evaluation.cpu import CPUBackend
 
         return CPUBackend(env_ids, episodes, workers=workers, max_envs=max_envs, progress=progress)
     from vgfm_mjx.evaluation.mjx import MJXBackend  # raises envs.registry.UnknownEnvError for ids without a port
 
-    return MJXBackend(env_ids, episodes, impl=mjx_impl, progress=progress)
+    return MJXBackend(env_ids, episodes, impl=resolve_mjx_impl(mjx_impl), progress=progress)
 
 
 def episode_seeds(member_seeds, episodes: int, eval_round: int) -> np.ndarray:

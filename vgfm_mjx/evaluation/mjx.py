@@ -37,6 +37,7 @@ class MJXBackend:
         from envs import registry
 
         precision = precision or ('float32' if impl == 'warp' else 'float64')
+        self.name = f'mjx ({impl}, {precision})'  # which physics produced a figure, in logs and results
         if precision not in ('float32', 'float64'):
             raise ValueError(f"precision must be 'float32' or 'float64', got {precision!r}")
         if impl == 'warp' and precision != 'float32':
