@@ -48,8 +48,8 @@ def resolve_backend(name: str, env_id: str, mjx_impl: str = 'auto') -> str:
 def make_backend(name: str, env_ids: list[str], episodes: int, workers: int | None = None,
                  max_envs: int | None = None, progress: bool = True, mjx_impl: str = 'auto'):
     """workers and max_envs (OGBench envs alive at once) are the cpu backend's, mjx_impl ('auto', 'jax' or
-    'warp', each in its default precision; resolve_mjx_impl) the mjx backend's. Both show a progress bar of finished episodes unless `progress` is
-    False."""
+    'warp', each in its default precision; resolve_mjx_impl) the mjx backend's. Both show a progress bar of
+    finished episodes unless `progress` is False."""
     name = resolve_backend(name, env_ids[0], mjx_impl)
     if name == 'cpu':
         from vgfm_mjx.evaluation.cpu import CPUBackend
