@@ -325,11 +325,11 @@ class VGFM:
     # ------------------------------------------------------------------------------------ update
     def gradients(self, state: TrainState, batch: Batch, key):
         """(actor_grads, critic_grads, metrics) of one step: critic and actor losses from the same state."""
-        k_critic, k_actor = jax.random.split(key)
         if self.config.fused_critic_pass:
             (actor_grads, critic_grads), info = jax.grad(self.fused_losses, has_aux=True)(
                 (state.actor_params, state.critic_params), state, batch, key)
             return actor_grads, critic_grads, info
+        k_critic, k_actor = jax.random.split(key)  # the same split as in fused_losses
         critic_grads, critic_info = jax.grad(self.critic_loss, has_aux=True)(state.critic_params, state, batch, k_critic)
         actor_grads, actor_info = jax.grad(self.actor_loss, has_aux=True)(state.actor_params, state, batch, k_actor)
         return actor_grads, critic_grads, {**critic_info, **actor_info}
