@@ -54,7 +54,7 @@ class UnknownEnvError(ValueError):
 # only these are the default evaluation backend ('auto'), e.g. {'cube-single-play': ('warp',)}. cube-single on
 # MJX-JAX has its parity (docs/parity.md, finding 27), but its sweep is 2.3x slower than the cpu backend on a
 # 16-core H100 machine (docs/benchmarks.md, session 8); on MuJoCo Warp its sweep is 6.9x faster (session 13), but
-# its closed-loop parity is measured on one task only (finding 36). For locomotion no goal-reaching policy exists
+# its closed-loop parity is measured on three of five tasks (finding 36). For locomotion no goal-reaching policy exists
 # to measure success parity; there MJX-JAX is 1.7x faster than the cpu backend and MuJoCo Warp 9-11x (session 12).
 DEFAULT_READY: dict[str, tuple[str, ...]] = {}
 
