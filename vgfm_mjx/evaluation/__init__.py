@@ -50,14 +50,15 @@ def make_backend(name: str, env_ids: list[str], episodes: int, workers: int | No
     """workers and max_envs (OGBench envs alive at once) are the cpu backend's, mjx_impl ('auto', 'jax' or
     'warp', each in its default precision; resolve_mjx_impl) the mjx backend's. Both show a progress bar of
     finished episodes unless `progress` is False."""
-    name = resolve_backend(name, env_ids[0], mjx_impl)
+    impl = resolve_mjx_impl(mjx_impl)
+    name = resolve_backend(name, env_ids[0], impl)
     if name == 'cpu':
         from vgfm_mjx.evaluation.cpu import CPUBackend
 
         return CPUBackend(env_ids, episodes, workers=workers, max_envs=max_envs, progress=progress)
     from vgfm_mjx.evaluation.mjx import MJXBackend  # raises envs.registry.UnknownEnvError for ids without a port
 
-    return MJXBackend(env_ids, episodes, impl=resolve_mjx_impl(mjx_impl), progress=progress)
+    return MJXBackend(env_ids, episodes, impl=impl, progress=progress)
 
 
 def episode_seeds(member_seeds, episodes: int, eval_round: int) -> np.ndarray:
