@@ -5,16 +5,8 @@
 # runs bench/gpu_manip_check.sh, which collects the parts in $HOME/warp and installs the wheel once all three
 # are there). Run from the repository root after split-warp.sh and gpu-wheels.sh.
 set -euo pipefail
-limit=$((64 * 1024 * 1024))
-tree=$(git ls-files -z | du -cb --files0-from=- | tail -1 | cut -f1)
-room=$((limit - tree - 2 * 1000 * 1000))  # what one call can carry besides the tree (2 MB spare for untracked files)
+. bench/carry_lib.sh  # room, name, sha, and the wheel in $tmp/$name
 whl=$(du -sb .whl | cut -f1)
-name=$(cat .warp1/NAME)
-sha=$(cat .warp*/SHA256)
-tmp=$(mktemp -d)
-trap 'rm -rf "$tmp"' EXIT
-cat $(ls .warp*/part.* | sort -t/ -k2) > "$tmp/$name"
-(cd "$tmp" && echo "$sha  $name" | sha256sum -c --quiet)
 size=$(stat -c %s "$tmp/$name")
 first=$((room - whl)); second=$room; third=$((size - first - second))
 [ $first -gt 0 ] && [ $third -gt 0 ] && [ $third -le $room ] \

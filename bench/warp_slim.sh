@@ -7,14 +7,7 @@
 # collects the parts in $HOME/warpslim and unpacks them into /tmp/site once both are there (SHA256 checked).
 # Run from the repository root after split-warp.sh, warp_parts.sh, gpu-wheels.sh and dm_control_slim.sh.
 set -euo pipefail
-limit=$((64 * 1024 * 1024))
-tree=$(git ls-files -z | du -cb --files0-from=- | tail -1 | cut -f1)
-room=$((limit - tree - 2 * 1000 * 1000))  # what one call can carry besides the tree (2 MB spare for untracked files)
-name=$(cat .warp1/NAME)
-tmp=$(mktemp -d)
-trap 'rm -rf "$tmp"' EXIT
-cat $(ls .warp*/part.* | sort -t/ -k2) > "$tmp/$name"
-(cd "$tmp" && echo "$(cat "$OLDPWD"/.warp3/SHA256)  $name" | sha256sum -c --quiet)
+. bench/carry_lib.sh  # room, name, sha, and the wheel in $tmp/$name
 mkdir "$tmp/x" && (cd "$tmp/x" && unzip -q "../$name")
 tar cf - -C "$tmp/x" --exclude=warp/bin/warp-clang.so --exclude=warp/examples --exclude=warp/tests . \
   | xz -T2 -6 > "$tmp/warp_slim.tar.xz"
