@@ -51,12 +51,13 @@ class UnknownEnvError(ValueError):
 
 
 # Ports and MJX impls with measured closed-loop success parity whose GPU sweep beats the lockstep cpu backend;
-# only these are the default evaluation backend ('auto'), e.g. {'cube-single-play': ('warp',)}. cube-single on
-# MJX-JAX has its parity (docs/parity.md, finding 27), but its sweep is 2.3x slower than the cpu backend on a
-# 16-core H100 machine (docs/benchmarks.md, session 8); on MuJoCo Warp its sweep is 6.9x faster (session 13), but
-# its closed-loop parity is measured on three of five tasks (finding 36). For locomotion no goal-reaching policy exists
-# to measure success parity; there MJX-JAX is 1.7x faster than the cpu backend and MuJoCo Warp 9-11x (session 12).
-DEFAULT_READY: dict[str, tuple[str, ...]] = {}
+# only these are the default evaluation backend ('auto'). tests/test_envs_mjx.py checks that each has 200-episode
+# parity JSONs for its five tasks in docs/runs/. cube-single on MuJoCo Warp: all five tasks agree over 200 episodes
+# (docs/parity.md, finding 36; |z| <= 0.58) and its sweep is 6.9x the cpu backend (docs/benchmarks.md, session 13).
+# Not cube-single on MJX-JAX: its sweep is 2.3x slower than the cpu backend on a 16-core H100 machine (session 8).
+# cube-double and scene lack 200-episode closed loops with their current models on either impl; locomotion has no goal-reaching policy to
+# measure success parity with (there MJX-JAX is 1.7x faster than the cpu backend and MuJoCo Warp 9-11x).
+DEFAULT_READY: dict[str, tuple[str, ...]] = {'cube-single-play': ('warp',)}
 
 
 def known_env_ids() -> list[str]:
