@@ -57,14 +57,14 @@ def test_auto_picks_warp_on_a_gpu_only_where_its_parity_is_measured(monkeypatch)
 def test_default_ready_ports_have_their_closed_loop_parity_on_record():
     """Every (port, impl) that 'auto' evaluates in MJX has, for each of its five tasks, an envs.parity closed-loop
     JSON in docs/runs/ with that impl and the model it uses now, >= 200 episodes per task (issue 4's bar) and
-    success rates within 2 standard errors of OGBench's."""
+    success rates within 2 standard errors of OGBench's (and none such outside them)."""
     import json
     import pathlib
 
     from envs import model_edits
 
     runs = pathlib.Path(__file__).resolve().parents[1] / 'docs' / 'runs'
-    passed = set()  # (env_id, impl) with a qualifying measurement
+    passed, failed = set(), set()  # (env_id, impl) with a 200-episode measurement within / outside 2 SE
     for path in runs.glob('closed_loop*/*.json'):
         result = json.loads(path.read_text())
         edits = list(model_edits.JAX_EDITS) if result['impl'] == 'jax' else []
@@ -72,11 +72,12 @@ def test_default_ready_ports_have_their_closed_loop_parity_on_record():
             continue  # measured with an older model
         for run in result['closed_loop']:
             if run['episodes_per_task'] >= 200:
-                passed.update((t['env_id'], result['impl']) for t in run['tasks'] if t['within_2se'])
+                for t in run['tasks']:
+                    (passed if t['within_2se'] else failed).add((t['env_id'], result['impl']))
     for dataset, impls in registry.DEFAULT_READY.items():
         for impl in impls:
             missing = [t for t in range(1, registry.NUM_TASKS + 1)
-                       if (f'{dataset}-singletask-task{t}-v0', impl) not in passed]
+                       if (f'{dataset}-singletask-task{t}-v0', impl) not in passed - failed]
             assert not missing, f'{dataset} on {impl}: no 200-episode closed-loop parity on record for tasks {missing}'
 
 
