@@ -23,6 +23,12 @@ SLAB_CUTS = 48  # candidate cut planes per axis and part of a link's hull
 JAX_EDITS = (CYLINDERS_TO_BOXES, GRIPPER_MESHES_TO_SLAB_BOXES)  # what impl='jax' uses (envs.manipspace.MJX_MODEL_CHANGES)
 
 
+def recorded(impl: str) -> list[str]:
+    """The edits a manipulation port on `impl` uses now, as envs.parity records them (`mjx_model_edits`): the
+    JAX model's, or none for MuJoCo Warp, which collides OGBench's meshes and cylinders."""
+    return list(JAX_EDITS) if impl == 'jax' else []
+
+
 def apply(m: mujoco.MjModel, edits=JAX_EDITS) -> mujoco.MjModel:
     """Edit m in place (and return it).
 

@@ -394,7 +394,7 @@ def _run(args) -> int:
     out = {'env_id': args.env_id, 'impl': args.impl, 'platform': jax.default_backend(),
            'device': str(jax.devices()[0].device_kind), 'dtype': str(jnp.zeros(()).dtype)}
     if args.env_id.startswith(('cube-', 'scene-')):  # which version of the JAX model (docs/parity.md finding 31)
-        out['mjx_model_edits'] = list(model_edits.JAX_EDITS) if args.impl == 'jax' else []
+        out['mjx_model_edits'] = model_edits.recorded(args.impl)
     if args.resets:
         t0 = time.perf_counter()
         out['reset'] = reset_statistics(env, args.resets, args.seed)

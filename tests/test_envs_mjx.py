@@ -67,8 +67,7 @@ def test_default_ready_ports_have_their_closed_loop_parity_on_record():
     passed, failed = set(), set()  # (env_id, impl) with a 200-episode measurement within / outside 2 SE
     for path in runs.glob('closed_loop*/*.json'):
         result = json.loads(path.read_text())
-        edits = list(model_edits.JAX_EDITS) if result['impl'] == 'jax' else []
-        if result.get('mjx_model_edits') != edits:
+        if result.get('mjx_model_edits') != model_edits.recorded(result['impl']):
             continue  # measured with an older model
         for run in result['closed_loop']:
             if run['episodes_per_task'] >= 200:
