@@ -392,7 +392,8 @@ def _run(args) -> int:
         return 2
     env.size_for_batch(max(1, args.resets, args.states, args.rollouts[0]))  # the largest batch stepped together
     out = {'env_id': args.env_id, 'impl': args.impl, 'platform': jax.default_backend(),
-           'device': str(jax.devices()[0].device_kind), 'dtype': str(jnp.zeros(()).dtype)}
+           'device': str(jax.devices()[0].device_kind), 'dtype': str(jnp.zeros(()).dtype),
+           'seed': args.seed}  # runs of other seeds are independent samples (envs.parity_record pools them)
     if args.env_id.startswith(('cube-', 'scene-')):  # which version of the JAX model (docs/parity.md finding 31)
         out['mjx_model_edits'] = model_edits.recorded(args.impl)
     if args.resets:

@@ -55,29 +55,43 @@ def test_auto_picks_warp_on_a_gpu_only_where_its_parity_is_measured(monkeypatch)
 
 
 def test_default_ready_ports_have_their_closed_loop_parity_on_record():
-    """Every (port, impl) that 'auto' evaluates in MJX has, for each of its five tasks, an envs.parity closed-loop
-    JSON in docs/runs/ with that impl and the model it uses now, >= 200 episodes per task (issue 4's bar) and
-    success rates within 2 standard errors of OGBench's (and none such outside them)."""
-    import json
-    import pathlib
+    """Every (port, impl) that 'auto' evaluates in MJX has, for each of its five tasks, envs.parity closed-loop
+    JSONs in docs/runs/ with that impl and the model it uses now, which pooled over independent seeds
+    (envs.parity_record) hold >= 200 episodes (issue 4's bar) and success rates within 2 standard errors of
+    OGBench's."""
+    from envs import model_edits, parity_record
 
-    from envs import model_edits
-
-    runs = pathlib.Path(__file__).resolve().parents[1] / 'docs' / 'runs'
-    passed, failed = set(), set()  # (env_id, impl) with a 200-episode measurement within / outside 2 SE
-    for path in runs.glob('closed_loop*/*.json'):
-        result = json.loads(path.read_text())
-        if result.get('mjx_model_edits') != model_edits.recorded(result['impl']):
-            continue  # measured with an older model
-        for run in result['closed_loop']:
-            if run['episodes_per_task'] >= 200:
-                for t in run['tasks']:
-                    (passed if t['within_2se'] else failed).add((t['env_id'], result['impl']))
+    ok = {(r.env_id, r.impl) for r in parity_record.on_record()
+          if r.model_edits is not None and list(r.model_edits) == model_edits.recorded(r.impl)
+          and r.episodes >= 200 and r.within_2se}
     for dataset, impls in registry.DEFAULT_READY.items():
         for impl in impls:
-            missing = [t for t in range(1, registry.NUM_TASKS + 1)
-                       if (f'{dataset}-singletask-task{t}-v0', impl) not in passed - failed]
+            missing = [t for t in range(1, registry.NUM_TASKS + 1) if (f'{dataset}-singletask-task{t}-v0', impl) not in ok]
             assert not missing, f'{dataset} on {impl}: no 200-episode closed-loop parity on record for tasks {missing}'
+
+
+def test_closed_loop_runs_pool_over_seeds_and_count_a_seed_once(tmp_path):
+    """Runs of other seeds add their episodes; of runs sharing a seed (the same reset states) only the longest
+    counts; a pooled gap outside 2 standard errors fails however the single runs look."""
+    import json
+
+    from envs import parity_record
+
+    def write(name, seed, n, cpu, mjx):
+        task = {'env_id': 'scene-play-singletask-task5-v0', 'cpu_success': cpu / n, 'mjx_success': mjx / n}
+        run = {'policy': 'oracle, noise 0.1', 'sides': ['cpu', 'mjx'], 'episodes_per_task': n, 'tasks': [task]}
+        (tmp_path / name).write_text(json.dumps({'impl': 'warp', 'mjx_model_edits': [], 'seed': seed,
+                                                 'closed_loop': [run]}))
+
+    write('a.json', 0, 100, 90, 81)   # z -1.82: within 2 SE alone
+    write('b.json', 0, 50, 45, 45)    # the first 50 episodes of a.json: not counted again
+    write('c.json', 1, 100, 90, 81)   # independent: pooled z -2.58
+    (r,) = parity_record.on_record([tmp_path])
+    assert (r.episodes, r.seeds, r.cpu_successes, r.mjx_successes) == (200, [0, 1], 180, 162)
+    assert abs(r.z + 2.58) < 0.01 and not r.within_2se
+    (tmp_path / 'd.json').write_text(json.dumps({'impl': 'warp', 'closed_loop': []}))
+    with pytest.raises(ValueError, match='no "seed" field'):
+        parity_record.on_record([tmp_path])
 
 
 def test_warp_backend_without_warp_lang_says_how_to_install_it():

@@ -1,0 +1,132 @@
+"""Closed-loop success parity on record: every `envs.parity --closed-loop --json` file under docs/runs/, pooled.
+
+  python -m envs.parity_record [DIR ...]     # default: docs/runs/closed_loop*/
+
+Runs of one task with the same MJX impl, model edits and oracle policy are pooled when their `--seed`s differ:
+a seed draws its own reset states (`vgfm_mjx.evaluation.episode_seeds`) and oracle noise, so such runs are
+independent samples, and 32 episodes from each of several sessions add up to one 200-episode measurement. Runs
+with the same seed start from the same states (a 100-episode run's states are the first 100 of the 200-episode
+run's), so of those only the one with the most episodes counts. Pooled success rates are compared as one run's
+are (`envs.parity._success_rows`): their difference in standard errors of the difference.
+Files written before the seed was recorded in them all ran with `--seed 0`, except the one whose name says
+`seed1`; their `seed` field was added afterwards from the command lines that made them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import sys
+from dataclasses import dataclass, field
+
+import numpy as np
+
+RUNS = pathlib.Path(__file__).resolve().parents[1] / 'docs' / 'runs'
+
+
+@dataclass
+class Pooled:
+    """One task's pooled closed loop under one (impl, model edits, policy)."""
+    env_id: str
+    impl: str
+    model_edits: tuple[str, ...]
+    policy: str
+    seeds: list[int] = field(default_factory=list)
+    episodes: int = 0
+    cpu_successes: int = 0
+    mjx_successes: int = 0
+    files: list[str] = field(default_factory=list)
+
+    @property
+    def cpu_success(self) -> float:
+        return self.cpu_successes / self.episodes
+
+    @property
+    def mjx_success(self) -> float:
+        return self.mjx_successes / self.episodes
+
+    @property
+    def se_diff(self) -> float:
+        pc, pm, n = self.cpu_success, self.mjx_success, self.episodes
+        return float(np.sqrt(pc * (1 - pc) / n + pm * (1 - pm) / n))
+
+    @property
+    def z(self) -> float:
+        return (self.mjx_success - self.cpu_success) / self.se_diff if self.se_diff > 0 else 0.0
+
+    @property
+    def within_2se(self) -> bool:
+        if self.se_diff == 0:
+            return self.cpu_successes == self.mjx_successes
+        return abs(self.mjx_success - self.cpu_success) <= 2 * self.se_diff
+
+
+def task_runs(paths) -> list[dict]:
+    """One record per (file, noise level, task) of MJX-vs-OGBench closed loops (ablations of OGBench's CPU env
+    against itself, `--cpu-model-edits`, are left out: they measure no MJX impl)."""
+    out = []
+    for path in paths:
+        result = json.loads(pathlib.Path(path).read_text())
+        if 'seed' not in result:
+            raise ValueError(f'{path}: no "seed" field; envs.parity records it since session 19: add the --seed '
+                             'the file was made with (0 by default) before pooling it')
+        for run in result.get('closed_loop', []):
+            side = run.get('sides', ['cpu', 'mjx'])[1]
+            if side != 'mjx':
+                continue
+            n = int(run['episodes_per_task'])
+            for t in run['tasks']:
+                out.append({'env_id': t['env_id'], 'impl': result['impl'], 'policy': run['policy'],
+                            'model_edits': tuple(result['mjx_model_edits']) if 'mjx_model_edits' in result else None,
+                            'seed': int(result['seed']), 'episodes': n, 'path': str(path),
+                            'cpu_successes': int(round(t['cpu_success'] * n)),
+                            'mjx_successes': int(round(t['mjx_success'] * n))})
+    return out
+
+
+def pool(records) -> list[Pooled]:
+    """Pool records by (task, impl, model edits, policy); per seed only the run with the most episodes."""
+    best: dict[tuple, dict] = {}
+    for r in records:
+        key = (r['env_id'], r['impl'], r['model_edits'], r['policy'], r['seed'])
+        if key not in best or r['episodes'] > best[key]['episodes']:
+            best[key] = r
+    pooled: dict[tuple, Pooled] = {}
+    for (env_id, impl, edits, policy, seed), r in sorted(best.items(), key=lambda kv: str(kv[0])):
+        p = pooled.setdefault((env_id, impl, edits, policy), Pooled(env_id, impl, edits, policy))
+        p.seeds.append(seed)
+        p.episodes += r['episodes']
+        p.cpu_successes += r['cpu_successes']
+        p.mjx_successes += r['mjx_successes']
+        p.files.append(pathlib.Path(r['path']).name)
+    return list(pooled.values())
+
+
+def on_record(dirs=None) -> list[Pooled]:
+    """Pooled closed loops of every JSON in `dirs` (default: docs/runs/closed_loop*/)."""
+    dirs = [pathlib.Path(d) for d in dirs] if dirs else sorted(RUNS.glob('closed_loop*'))
+    return pool(task_runs(sorted(p for d in dirs for p in d.glob('*.json'))))
+
+
+def main(argv=None) -> int:
+    from envs import model_edits
+
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument('dirs', nargs='*', help='folders of envs.parity --closed-loop JSON files')
+    p.add_argument('--all-models', action='store_true',
+                   help='also runs made with model edits other than those the impl uses now')
+    args = p.parse_args(argv)
+    rows = [r for r in on_record(args.dirs or None)
+            if args.all_models or (r.model_edits is not None and list(r.model_edits) == model_edits.recorded(r.impl))]
+    print(f"{'task':<40} {'impl':<5} {'episodes':>8} {'seeds':<8} {'cpu':>6} {'mjx':>6} {'z':>6}  within 2 SE")
+    for r in sorted(rows, key=lambda r: (r.impl, r.env_id)):
+        print(f"{r.env_id:<40} {r.impl:<5} {r.episodes:>8} {','.join(map(str, r.seeds)):<8} {r.cpu_success:>6.3f} "
+              f"{r.mjx_success:>6.3f} {r.z:>+6.2f}  {'yes' if r.within_2se else 'NO'}"
+              + (f"  edits {'(before finding 31)' if r.model_edits is None else list(r.model_edits)}"
+                 if args.all_models else ''))
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
