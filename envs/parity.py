@@ -234,13 +234,14 @@ def rollout_statistics(env, episodes: int, steps: int, seed: int, batch: int = 0
 
 def closed_loop_success(env_id: str, episodes: int, seed: int, workers: int | None = None,
                         noises: tuple[float, ...] | None = None, cpu_envs: int = CPU_ENVS,
-                        world_batch: int = 0, impl: str = 'jax', precision: str = 'float64',
+                        world_batch: int = 0, min_world_batch: int = 0, impl: str = 'jax', precision: str = 'float64',
                         tasks: tuple[int, ...] | None = None, cpu_model_edits: tuple[str, ...] = ()) -> list[dict]:
     """Part 4 with OGBench's plan oracle, every task of env_id's dataset (or those numbered in `tasks`), both
     backends, one result per noise level. The MJX backend is built once; OGBench's side runs in chunks of at
     most `cpu_envs` environments (one task's episodes at a time): an OGBench manipulation env holds about
     230 MB, so the 1,000 episodes of five tasks at once would need 230 GB. `world_batch` > 0 steps the MJX
-    worlds in groups of that size; `impl` and `precision` choose the MJX side's physics (MJXBackend).
+    worlds in groups of that size (`min_world_batch`: see MJXBackend.run); `impl` and `precision` choose the MJX
+    side's physics (MJXBackend).
     `cpu_model_edits` (envs.model_edits names) replaces the MJX side by OGBench's CPU env with those edits to
     its model, driven by the same oracle noise streams as the reference: an ablation that measures what the
     edits alone change, apart from MJX's colliders and solver; the rows then name that side 'edited'."""
@@ -265,7 +266,8 @@ def closed_loop_success(env_id: str, episodes: int, seed: int, workers: int | No
     def phase(msg):  # where a run's time goes, on stderr as it goes: a run cut off by a time limit still tells
         print(f'[closed loop {time.perf_counter() - t_start:7.1f} s] {msg}', file=sys.stderr, flush=True)
 
-    mjx_backend = MJXBackend(env_ids, episodes, impl=impl, precision=precision, progress=False, world_batch=world_batch)
+    mjx_backend = MJXBackend(env_ids, episodes, impl=impl, precision=precision, progress=False, world_batch=world_batch,
+                             min_world_batch=min_world_batch)
     phase(f'MJX backend built ({impl}, {len(env_ids)} tasks x {episodes} episodes)')
     env = mjx_backend.env
     task_index = mjx_backend.task_index
@@ -365,6 +367,9 @@ def main(argv=None) -> int:
     p.add_argument('--rollout-batch', type=int, metavar='B',
                    help='MJX worlds per program in --rollouts and --closed-loop; 0: all at once (default on a GPU); 16 (default on a '
                         'CPU) avoids the CPU runtime stall of docs/parity.md finding 18 and is faster there')
+    p.add_argument('--rollout-batch-min', type=int, default=0, metavar='M',
+                   help='--closed-loop: halve the last group of worlds down to M worlds as its episodes end (each new size '
+                        'is one more compile; 0: keep B). Running worlds are repacked into fewer groups either way')
     p.add_argument('--rollouts', type=int, nargs=2, default=[0, 0], metavar=('EPISODES', 'STEPS'),
                    help='locomotion: distribution parity after STEPS steps of smoothed random torques (0: skip)')
     p.add_argument('--oracle-noise', type=float, nargs='+', default=[0.1],
@@ -424,7 +429,8 @@ def _run(args) -> int:
     if args.closed_loop:
         out['closed_loop'] = closed_loop_success(args.env_id, args.closed_loop, args.seed, args.workers,
                                                  tuple(args.oracle_noise), cpu_envs=args.cpu_envs,
-                                                 world_batch=rollout_batch, impl=args.impl, precision=args.precision,
+                                                 world_batch=rollout_batch, min_world_batch=args.rollout_batch_min,
+                                                 impl=args.impl, precision=args.precision,
                                                  tasks=args.tasks, cpu_model_edits=tuple(args.cpu_model_edits))
         for res in out['closed_loop']:
             b = res['sides'][1]

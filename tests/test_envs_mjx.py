@@ -225,6 +225,67 @@ def test_host_policy_rollout_in_world_groups_equals_one_program(cube_env):
     assert (results[0]['length'] == 2).all()
 
 
+def test_host_policy_rollout_repacks_running_worlds_without_changing_results():
+    """MJXBackend.run repacks running worlds into fewer (and halved) groups as episodes end at different
+    times: every step the policy sees the same observations, and the episodes end with the same results, as
+    in one program of all worlds (a toy env with random episode lengths, so no physics to compile)."""
+    import flax.struct
+    import jax
+    import jax.numpy as jnp
+
+    from envs.interface import EnvState
+    from vgfm_mjx.evaluation.mjx import MJXBackend
+
+    class Data(flax.struct.PyTreeNode):
+        x: jax.Array
+        limit: jax.Array
+
+        def where(self, keep_old, old):
+            return jax.tree.map(lambda n, o: jnp.where(keep_old, o, n), self, old)
+
+    class ToyEnv:  # an episode lasts `limit` steps; success when the summed actions end above 0
+        def size_for_batch(self, worlds):
+            sizes[config].append(worlds)
+
+        def reset_task(self, key, task):
+            limit = jax.random.randint(key, (), 1, 13)
+            return EnvState.initial(Data(jnp.zeros(()), limit), jnp.stack([0.0, limit, task]).astype(jnp.float32), {})
+
+        def step(self, state, action):
+            data = Data(state.data.x + action[0], state.data.limit)
+            step = state.step + 1
+            done = step >= data.limit
+            return state.replace(data=data, obs=jnp.stack([data.x, data.limit, state.obs[2]]), step=step, done=done,
+                                 success=done & (data.x > 0))
+
+    def backend(batch, smallest):
+        b = MJXBackend.__new__(MJXBackend)
+        b.env, b.precision, b._compiled = ToyEnv(), 'float32', {}
+        b.num_members, b.episodes, b.task_index = 2, 7, np.asarray([0, 3], np.int32)
+        b.max_episode_steps, b.world_batch, b.min_world_batch = 12, batch, smallest
+        return b
+
+    seeds = np.arange(14).reshape(2, 7) * 7919
+    seen, results, sizes = {}, {}, {}
+    for config in ((0, 0), (4, 0), (4, 1)):
+        seen[config], sizes[config] = [], []
+
+        def policy(obs, key, seen=seen[config]):  # deterministic in obs
+            seen.append(obs.copy())
+            return np.sin(3 * obs[..., :1] + obs[..., 1:2] + obs[..., 2:3]) * np.ones((1, 1, 5))
+
+        results[config] = backend(*config).run(policy, seeds, jax.random.PRNGKey(0))
+    lengths = results[(0, 0)]['length']
+    assert len(set(lengths.ravel().tolist())) > 4  # episodes end at many different steps
+    assert 0 < results[(0, 0)]['success'].mean() < 1
+    assert sizes[(0, 0)] == [14] and set(sizes[(4, 0)]) == {4} and {4, 2} <= set(sizes[(4, 1)]), sizes
+    for config in ((4, 0), (4, 1)):
+        assert len(seen[config]) == len(seen[(0, 0)]) == lengths.max()
+        np.testing.assert_array_equal(np.stack(seen[config]), np.stack(seen[(0, 0)]))
+        for k in ('success', 'length'):
+            np.testing.assert_array_equal(results[config][k], results[(0, 0)][k])
+
+
 def test_closed_loop_parity_rejects_bad_tasks_and_non_manipulation_ids():
     """envs.parity --closed-loop --tasks: task numbers outside 1..5 and envs without plan oracles fail before
     any backend is built."""

@@ -29,11 +29,13 @@ class MJXBackend:
     name = 'mjx'
 
     def __init__(self, env_ids: list[str], episodes: int, impl: str = 'jax', max_steps: int | None = None,
-                 precision: str | None = None, chunk_steps: int = 25, progress: bool = True, world_batch: int = 0):
+                 precision: str | None = None, chunk_steps: int = 25, progress: bool = True, world_batch: int = 0,
+                 min_world_batch: int = 0):
         """env_ids: one OGBench singletask id per member (one dataset); `max_steps` shortens the time limit
         (tests only; results then differ from OGBench's protocol). `precision` defaults to the impl's: float64
         for 'jax', float32 for 'warp' (the only one MuJoCo Warp has). `chunk_steps` control steps run per device
-        call (see `_programs`). `world_batch` > 0 steps `run`'s worlds in groups of that size."""
+        call (see `_programs`). `world_batch` > 0 steps `run`'s worlds in groups of that size, and
+        `min_world_batch` lets `run` halve a last group down to that size as its episodes end (see `run`)."""
         from envs import registry
 
         precision = precision or ('float32' if impl == 'warp' else 'float64')
@@ -61,6 +63,7 @@ class MJXBackend:
         self.chunk_steps = max(1, min(int(chunk_steps), self.max_episode_steps))
         self.progress = progress
         self.world_batch = int(world_batch)
+        self.min_world_batch = int(min_world_batch)
         self._compiled = {}
         self.last_compile_s = 0.0  # compile time of the last run_many (0 when it reused a program)
 
@@ -126,42 +129,76 @@ class MJXBackend:
         as CPUBackend.run does: one jitted batched step per control step (for scripted policies such as
         OGBench's oracles; trained policies go through `run_many`, which keeps them on the device).
 
-        With `world_batch` B > 0 the M x E worlds step in groups of B, one program per group and control step,
-        and groups whose episodes have all ended are skipped. The policy still sees every episode each step.
-        On a CPU this avoids the XLA runtime stall of large programs (docs/parity.md, finding 18)."""
+        With `world_batch` B > 0 the M x E worlds step in groups of B, one program per group and control step.
+        On a CPU this avoids the XLA runtime stall of large programs (docs/parity.md, finding 18). A frozen
+        (finished) world costs as much as a running one, so the running worlds are repacked into fewer groups as
+        episodes end, and once one group is left it is halved while its running worlds fit, down to
+        `min_world_batch` (each new size is one more compile; 0: no halving). The policy still sees every
+        episode each step (a finished one's last observation); an episode's results do not depend on the groups
+        it stepped in beyond float rounding (`repack_worlds`)."""
         M, E = self.num_members, self.episodes
         n = M * E
-        B = min(self.world_batch or n, n)
-        groups = -(-n // B)
+        size = min(self.world_batch or n, n)
+        smallest = min(self.min_world_batch or size, size)
         with self._precision():
             seeds = np.asarray(episode_seeds, np.int64).astype(np.uint32).reshape(n)
-            seeds = np.concatenate([seeds, np.repeat(seeds[-1:], groups * B - n)])  # pad the last group
-            tasks = np.concatenate([np.repeat(self.task_index, E), np.repeat(self.task_index[-1:], groups * B - n)])
-            keys = jax.vmap(jax.random.PRNGKey)(jnp.asarray(seeds)).reshape(groups, B, 1, -1)
-            if 'host' not in self._compiled:  # reused by later runs
-                self.env.size_for_batch(B)
+            tasks = np.repeat(self.task_index, E)
+            if 'host' not in self._compiled:  # reused by later runs; jit traces each group size once
                 self._compiled['host'] = (jax.jit(self._start(1)), jax.jit(self._advance))
             start, advance = self._compiled['host']
-            # Each group is B "members" (own task) of one episode each: carries of shape (1, B, 1).
-            carries = [start(keys[g], jnp.asarray(tasks[g * B:(g + 1) * B])) for g in range(groups)]
 
-            def flat(i, carry):  # field i of a group's carry, one row per world
-                return np.asarray(carry[i]).reshape(B)
+            def start_groups(episodes, size):  # one carry (1, size, 1) per group; slots past the end stay idle
+                slots = np.full(-(-len(episodes) // size) * size, -1)
+                slots[:len(episodes)] = episodes
+                filled = np.where(slots < 0, episodes[-1], slots)
+                self.env.size_for_batch(size)  # before tracing a program of this size (MuJoCo Warp's buffers)
+                keys = jax.vmap(jax.random.PRNGKey)(jnp.asarray(seeds[filled]))
+                carries = []
+                for g in range(len(slots) // size):
+                    part = slice(g * size, (g + 1) * size)
+                    states, active, success, length = start(keys[part].reshape(size, 1, -1), jnp.asarray(tasks[filled[part]]))
+                    carries.append((states, active & jnp.asarray(slots[part] >= 0).reshape(1, size, 1), success, length))
+                return carries, slots.reshape(-1, size)
+
+            carries, slots = start_groups(np.arange(n), size)
+            obs = success = length = None
+
+            def read_back():  # every group's slots into per-episode host arrays (idle slots are -1)
+                nonlocal obs, success, length
+                for c, s in zip(carries, slots):
+                    own = s >= 0
+                    o = np.asarray(c[0].obs).reshape(len(s), -1)
+                    if obs is None:
+                        obs, success, length = np.zeros((n, o.shape[1]), o.dtype), np.zeros(n, np.float32), np.zeros(n, np.int32)
+                    obs[s[own]] = o[own]
+                    success[s[own]] = np.asarray(c[2]).reshape(-1)[own]
+                    length[s[own]] = np.asarray(c[3]).reshape(-1)[own]
+                return [np.asarray(c[1]).reshape(-1) & (s >= 0) for c, s in zip(carries, slots)]
+
             for t in range(self.max_episode_steps):
-                active = [flat(1, c).any() for c in carries]
-                if not any(active):
+                running = read_back()
+                alive = int(sum(r.sum() for r in running))
+                if alive == 0:
                     break
+                new_size = size
+                if -(-alive // size) == 1:
+                    while new_size // 2 >= max(alive, smallest):
+                        new_size //= 2
+                if new_size != size or -(-alive // size) < sum(bool(r.any()) for r in running):
+                    episodes = np.concatenate([s[r] for s, r in zip(slots, running)])
+                    template = start_groups(episodes, new_size)[0] if new_size != size else carries
+                    carries, slots = repack_worlds(carries, np.concatenate(running), new_size, template), \
+                        np.concatenate([episodes, np.full(-len(episodes) % new_size, -1)]).reshape(-1, new_size)
+                    size = new_size
+                    running = [np.asarray(c[1]).reshape(-1) for c in carries]
                 key, step_key = jax.random.split(key)
-                obs = np.concatenate([np.asarray(c[0].obs).reshape(B, -1) for c in carries])[:n]
                 actions = np.asarray(policy(obs.reshape(M, E, -1), step_key)).reshape(n, -1)
-                actions = np.concatenate([actions, np.repeat(actions[-1:], groups * B - n, axis=0)])
-                for g in range(groups):
-                    if active[g]:
-                        carries[g] = advance(carries[g], jnp.asarray(actions[g * B:(g + 1) * B]).reshape(1, B, 1, -1),
-                                             jnp.int32(t))
-            success = np.concatenate([flat(2, c) for c in carries])[:n].reshape(M, E)
-            length = np.concatenate([flat(3, c) for c in carries])[:n].reshape(M, E)
-            return {'success': success.astype(np.float32), 'length': length}
+                for c, (carry, s) in enumerate(zip(carries, slots)):
+                    if running[c].any():
+                        acts = actions[np.where(s >= 0, s, 0)].reshape(1, size, 1, -1)
+                        carries[c] = advance(carry, jnp.asarray(acts), jnp.int32(t))
+            read_back()
+            return {'success': success.reshape(M, E), 'length': length.reshape(M, E)}
 
     def run_many(self, policies, actor_params, episode_seeds: np.ndarray, key) -> list[dict]:
         """Roll out every episode once per policy; the same initial states for every policy.
@@ -206,3 +243,38 @@ class MJXBackend:
 
     def close(self) -> None:
         self._compiled.clear()
+
+
+def repack_worlds(carries: list, running: np.ndarray, size: int, template: list) -> list:
+    """The running worlds of `carries` (groups of (1, B, 1)-batched run carries, `running` their flat mask) in
+    ceil(count / size) groups of `size`, in order; the last group is padded with idle (not running) copies of
+    the first world. Leaves without the batch prefix (MuJoCo Warp's contact buffers, shared by a group's worlds
+    and rewritten by every step) come from `template`, carries of the new size."""
+    idx = np.flatnonzero(running)
+    groups = -(-len(idx) // size)
+    idx = np.concatenate([idx, np.full(groups * size - len(idx), idx[0])])
+    idle = np.arange(groups * size) >= running.sum()
+    b = np.asarray(carries[0][1]).shape[1]
+
+    def gather(*leaves):  # one leaf of every group -> the new groups' leaves (None: not batched)
+        if leaves[0].shape[:3] != (1, b, 1):
+            return _Groups(None)
+        flat = np.concatenate([np.asarray(x) for x in leaves], axis=1)[:, idx]
+        return _Groups([jnp.asarray(flat[:, g * size:(g + 1) * size]) for g in range(groups)])
+
+    gathered = jax.tree.leaves(jax.tree.map(gather, *carries))  # a _Groups is a leaf: not a registered pytree
+    out = []
+    for g in range(groups):
+        # the template's structure: MuJoCo Warp's Data records its buffer sizes as static pytree metadata
+        tmpl_leaves, structure = jax.tree.flatten(template[min(g, len(template) - 1)])
+        assert len(tmpl_leaves) == len(gathered), 'a template of another env'
+        carry = jax.tree.unflatten(structure, [t if p.leaves is None else p.leaves[g]
+                                               for p, t in zip(gathered, tmpl_leaves)])
+        active = carry[1] & jnp.asarray(~idle[g * size:(g + 1) * size]).reshape(1, size, 1)
+        out.append((carry[0], active, carry[2], carry[3]))
+    return out
+
+
+class _Groups:
+    def __init__(self, leaves):
+        self.leaves = leaves
