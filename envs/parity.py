@@ -349,7 +349,10 @@ def _success_rows(env_ids, results, episodes, side='mjx') -> list[dict]:
         rows.append({'env_id': env_id_m, 'cpu_success': pc, f'{side}_success': pm, 'se_diff': se, 'z': float(z),
                      'within_2se': bool(abs(pm - pc) <= 2 * se) if se > 0 else pc == pm,
                      'cpu_mean_length': float(lc.mean()), f'{side}_mean_length': float(lm.mean()),
-                     'length_z': float((lm.mean() - lc.mean()) / se_len) if se_len > 0 else 0.0})
+                     'length_z': float((lm.mean() - lc.mean()) / se_len) if se_len > 0 else 0.0,
+                     # per episode, so runs of other seeds pool into length comparisons too (envs.parity_record)
+                     'per_episode': {k: {'success': results[k]['success'][m].astype(int).tolist(),
+                                         'length': results[k]['length'][m].astype(int).tolist()} for k in ('cpu', side)}})
     return rows
 
 

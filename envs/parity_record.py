@@ -37,6 +37,17 @@ class Pooled:
     cpu_successes: int = 0
     mjx_successes: int = 0
     files: list[str] = field(default_factory=list)
+    lengths: dict | None = field(default_factory=lambda: {'cpu': [], 'mjx': []})  # None: a run without them
+
+    @property
+    def length_z(self) -> float | None:
+        """The difference of mean episode lengths (MJX - OGBench) in standard errors, over the pooled episodes;
+        None when a pooled run predates per-episode records (session 19)."""
+        if self.lengths is None:
+            return None
+        lc, lm = (np.asarray(self.lengths[k], float) for k in ('cpu', 'mjx'))
+        se = np.sqrt(lc.var(ddof=1) / len(lc) + lm.var(ddof=1) / len(lm))
+        return float((lm.mean() - lc.mean()) / se) if se > 0 else 0.0
 
     @property
     def cpu_success(self) -> float:
@@ -81,7 +92,8 @@ def task_runs(paths) -> list[dict]:
                             'model_edits': tuple(result['mjx_model_edits']) if 'mjx_model_edits' in result else None,
                             'seed': int(result['seed']), 'episodes': n, 'path': str(path),
                             'cpu_successes': int(round(t['cpu_success'] * n)),
-                            'mjx_successes': int(round(t['mjx_success'] * n))})
+                            'mjx_successes': int(round(t['mjx_success'] * n)),
+                            'lengths': {k: v['length'] for k, v in t['per_episode'].items()} if 'per_episode' in t else None})
     return out
 
 
@@ -100,6 +112,11 @@ def pool(records) -> list[Pooled]:
         p.cpu_successes += r['cpu_successes']
         p.mjx_successes += r['mjx_successes']
         p.files.append(pathlib.Path(r['path']).name)
+        if p.lengths is not None and r['lengths'] is not None:
+            for k in ('cpu', 'mjx'):
+                p.lengths[k] += r['lengths'][k]
+        else:
+            p.lengths = None
     return list(pooled.values())
 
 
@@ -119,10 +136,11 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     rows = [r for r in on_record(args.dirs or None)
             if args.all_models or (r.model_edits is not None and list(r.model_edits) == model_edits.recorded(r.impl))]
-    print(f"{'task':<40} {'impl':<5} {'episodes':>8} {'seeds':<8} {'cpu':>6} {'mjx':>6} {'z':>6}  within 2 SE")
+    print(f"{'task':<40} {'impl':<5} {'episodes':>8} {'seeds':<8} {'cpu':>6} {'mjx':>6} {'z':>6}  within 2 SE  length z")
     for r in sorted(rows, key=lambda r: (r.impl, r.env_id)):
         print(f"{r.env_id:<40} {r.impl:<5} {r.episodes:>8} {','.join(map(str, r.seeds)):<8} {r.cpu_success:>6.3f} "
-              f"{r.mjx_success:>6.3f} {r.z:>+6.2f}  {'yes' if r.within_2se else 'NO'}"
+              f"{r.mjx_success:>6.3f} {r.z:>+6.2f}  {'yes' if r.within_2se else 'NO':<11}  "
+              f"{'–' if r.length_z is None else format(r.length_z, '+.2f')}"
               + (f"  edits {'(before finding 31)' if r.model_edits is None else list(r.model_edits)}"
                  if args.all_models else ''))
     return 0

@@ -89,6 +89,19 @@ def test_closed_loop_runs_pool_over_seeds_and_count_a_seed_once(tmp_path):
     (r,) = parity_record.on_record([tmp_path])
     assert (r.episodes, r.seeds, r.cpu_successes, r.mjx_successes) == (200, [0, 1], 180, 162)
     assert abs(r.z + 2.58) < 0.01 and not r.within_2se
+    assert r.length_z is None  # these runs carry no per-episode lengths
+    runs = {}
+    for seed, (cpu, mjx) in enumerate([([10, 20, 30], [12, 22, 35]), ([40, 50], [41, 52])]):
+        task = {'env_id': 'cube-double-play-singletask-task4-v0', 'cpu_success': 1.0, 'mjx_success': 1.0,
+                'per_episode': {'cpu': {'length': cpu}, 'mjx': {'length': mjx}}}
+        runs[f'l{seed}.json'] = {'impl': 'warp', 'mjx_model_edits': [], 'seed': seed, 'closed_loop': [
+            {'policy': 'oracle', 'episodes_per_task': len(cpu), 'tasks': [task]}]}
+    (tmp_path / 'lengths').mkdir()
+    for name, result in runs.items():
+        (tmp_path / 'lengths' / name).write_text(json.dumps(result))
+    (r,) = parity_record.on_record([tmp_path / 'lengths'])
+    lc, lm = np.array([10, 20, 30, 40, 50.]), np.array([12, 22, 35, 41, 52.])
+    assert r.episodes == 5 and abs(r.length_z - (lm.mean() - lc.mean()) / np.sqrt(lc.var(ddof=1) / 5 + lm.var(ddof=1) / 5)) < 1e-9
     (tmp_path / 'd.json').write_text(json.dumps({'impl': 'warp', 'closed_loop': []}))
     with pytest.raises(ValueError, match='no "seed" field'):
         parity_record.on_record([tmp_path])
