@@ -107,7 +107,7 @@ warp_prof() {  # name, env id, limit, extra args: bench/warp_profile.py with a k
   echo "== $1 (rc $?)"; grep -v '^{' $OUT/warp_profile_$1.log | tail -1 | cut -c1-500
   trace_tail $1
 }
-# 200 x 230 MB fits the 128 GB host; seed 100: other episodes than the CPU runs' (seeds 0-3), so envs.parity_record pools both
+# 200 x 230 MB fits the 128 GB host; seed 100: other episodes than the CPU runs' (seeds 0-4), so envs.parity_record pools both
 CL="--closed-loop 200 --oracle-noise ${CL_NOISE:-0.1 0.5} --workers 16 --cpu-envs 200 --seed ${CL_SEED:-100} ${CL_TASKS:+--tasks $CL_TASKS}"
 CL_ONLY="--resets 0 --states 0 $CL"  # argparse keeps the last value of a flag
 WARP="--impl warp --precision float32"
