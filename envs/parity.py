@@ -32,6 +32,7 @@ import numpy as np
 from mujoco import mjx
 
 from envs import model_edits, registry
+from envs.parity_record import mean_gap_z, success_gap
 
 CPU_ENVS = 100  # --closed-loop: OGBench envs alive at once (about 230 MB each for manipulation: 23 GB)
 
@@ -343,13 +344,10 @@ def _success_rows(env_ids, results, episodes, side='mjx') -> list[dict]:
         sc, sm = results['cpu']['success'][m], results[side]['success'][m]
         lc, lm = results['cpu']['length'][m].astype(float), results[side]['length'][m].astype(float)
         pc, pm = float(sc.mean()), float(sm.mean())
-        se = float(np.sqrt(pc * (1 - pc) / episodes + pm * (1 - pm) / episodes))
-        z = (pm - pc) / se if se > 0 else 0.0
-        se_len = float(np.sqrt(lc.var(ddof=1) / episodes + lm.var(ddof=1) / episodes))
+        se, z, within = success_gap(pc, pm, episodes)
         rows.append({'env_id': env_id_m, 'cpu_success': pc, f'{side}_success': pm, 'se_diff': se, 'z': float(z),
-                     'within_2se': bool(abs(pm - pc) <= 2 * se) if se > 0 else pc == pm,
-                     'cpu_mean_length': float(lc.mean()), f'{side}_mean_length': float(lm.mean()),
-                     'length_z': float((lm.mean() - lc.mean()) / se_len) if se_len > 0 else 0.0,
+                     'within_2se': within, 'cpu_mean_length': float(lc.mean()), f'{side}_mean_length': float(lm.mean()),
+                     'length_z': mean_gap_z(lc, lm),
                      # per episode, so runs of other seeds pool into length comparisons too (envs.parity_record)
                      'per_episode': {k: {'success': results[k]['success'][m].astype(int).tolist(),
                                          'length': results[k]['length'][m].astype(int).tolist()} for k in ('cpu', side)}})

@@ -7,7 +7,7 @@ a seed draws its own reset states (`vgfm_mjx.evaluation.episode_seeds`) and orac
 independent samples, and 32 episodes from each of several sessions add up to one 200-episode measurement. Runs
 with the same seed start from the same states (a 100-episode run's states are the first 100 of the 200-episode
 run's), so of those only the one with the most episodes counts. Pooled success rates are compared as one run's
-are (`envs.parity._success_rows`): their difference in standard errors of the difference.
+are (`success_gap`, which `envs.parity` uses too): their difference in standard errors of the difference.
 Files written before the seed was recorded in them all ran with `--seed 0`, except the one whose name says
 `seed1`; their `seed` field was added afterwards from the command lines that made them.
 """
@@ -23,6 +23,22 @@ from dataclasses import dataclass, field
 import numpy as np
 
 RUNS = pathlib.Path(__file__).resolve().parents[1] / 'docs' / 'runs'
+
+
+def success_gap(cpu_rate: float, mjx_rate: float, n: int) -> tuple[float, float, bool]:
+    """Two success rates over n episodes each: the standard error of their difference, the difference (MJX -
+    OGBench) in those errors, and whether it is within 2 of them (issue 4's bar; equal rates when both are 0 or 1)."""
+    se = float(np.sqrt(cpu_rate * (1 - cpu_rate) / n + mjx_rate * (1 - mjx_rate) / n))
+    if se == 0:
+        return se, 0.0, cpu_rate == mjx_rate
+    return se, (mjx_rate - cpu_rate) / se, bool(abs(mjx_rate - cpu_rate) <= 2 * se)
+
+
+def mean_gap_z(cpu_values, mjx_values) -> float:
+    """The difference of two means (MJX - OGBench) in standard errors of the difference (unequal variances)."""
+    a, b = np.asarray(cpu_values, float), np.asarray(mjx_values, float)
+    se = float(np.sqrt(a.var(ddof=1) / len(a) + b.var(ddof=1) / len(b)))
+    return float((b.mean() - a.mean()) / se) if se > 0 else 0.0
 
 
 @dataclass
@@ -43,11 +59,7 @@ class Pooled:
     def length_z(self) -> float | None:
         """The difference of mean episode lengths (MJX - OGBench) in standard errors, over the pooled episodes;
         None when a pooled run predates per-episode records (session 19)."""
-        if self.lengths is None:
-            return None
-        lc, lm = (np.asarray(self.lengths[k], float) for k in ('cpu', 'mjx'))
-        se = np.sqrt(lc.var(ddof=1) / len(lc) + lm.var(ddof=1) / len(lm))
-        return float((lm.mean() - lc.mean()) / se) if se > 0 else 0.0
+        return None if self.lengths is None else mean_gap_z(self.lengths['cpu'], self.lengths['mjx'])
 
     @property
     def cpu_success(self) -> float:
@@ -58,19 +70,12 @@ class Pooled:
         return self.mjx_successes / self.episodes
 
     @property
-    def se_diff(self) -> float:
-        pc, pm, n = self.cpu_success, self.mjx_success, self.episodes
-        return float(np.sqrt(pc * (1 - pc) / n + pm * (1 - pm) / n))
-
-    @property
     def z(self) -> float:
-        return (self.mjx_success - self.cpu_success) / self.se_diff if self.se_diff > 0 else 0.0
+        return success_gap(self.cpu_success, self.mjx_success, self.episodes)[1]
 
     @property
     def within_2se(self) -> bool:
-        if self.se_diff == 0:
-            return self.cpu_successes == self.mjx_successes
-        return abs(self.mjx_success - self.cpu_success) <= 2 * self.se_diff
+        return success_gap(self.cpu_success, self.mjx_success, self.episodes)[2]
 
 
 def task_runs(paths) -> list[dict]:

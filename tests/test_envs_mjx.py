@@ -102,6 +102,18 @@ def test_closed_loop_runs_pool_over_seeds_and_count_a_seed_once(tmp_path):
     (r,) = parity_record.on_record([tmp_path / 'lengths'])
     lc, lm = np.array([10, 20, 30, 40, 50.]), np.array([12, 22, 35, 41, 52.])
     assert r.episodes == 5 and abs(r.length_z - (lm.mean() - lc.mean()) / np.sqrt(lc.var(ddof=1) / 5 + lm.var(ddof=1) / 5)) < 1e-9
+    # one run pooled alone gives the figures envs.parity wrote for it
+    from envs.parity import _success_rows
+
+    results = {'cpu': {'success': np.array([[1, 1, 0, 1, 1, 0]], np.float32), 'length': np.array([[9, 7, 20, 8, 6, 20]])},
+               'mjx': {'success': np.array([[1, 0, 0, 0, 1, 0]], np.float32), 'length': np.array([[5, 20, 20, 20, 9, 20]])}}
+    row = _success_rows(['scene-play-singletask-task5-v0'], results, 6)[0]
+    (tmp_path / 'one').mkdir()
+    (tmp_path / 'one' / 'r.json').write_text(json.dumps({'impl': 'warp', 'mjx_model_edits': [], 'seed': 0, 'closed_loop': [
+        {'policy': 'oracle', 'episodes_per_task': 6, 'tasks': [row]}]}))
+    (r,) = parity_record.on_record([tmp_path / 'one'])
+    assert r.within_2se == row['within_2se'] and r.z != 0  # z: the row's rates are float32 means
+    np.testing.assert_allclose([r.z, r.length_z], [row['z'], row['length_z']], rtol=1e-6)
     (tmp_path / 'd.json').write_text(json.dumps({'impl': 'warp', 'closed_loop': []}))
     with pytest.raises(ValueError, match='no "seed" field'):
         parity_record.on_record([tmp_path])
