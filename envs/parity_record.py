@@ -52,7 +52,6 @@ class Pooled:
     episodes: int = 0
     cpu_successes: int = 0
     mjx_successes: int = 0
-    files: list[str] = field(default_factory=list)
     lengths: dict | None = field(default_factory=lambda: {'cpu': [], 'mjx': []})  # None: a run without them
 
     @property
@@ -95,7 +94,7 @@ def task_runs(paths) -> list[dict]:
             for t in run['tasks']:
                 out.append({'env_id': t['env_id'], 'impl': result['impl'], 'policy': run['policy'],
                             'model_edits': tuple(result['mjx_model_edits']) if 'mjx_model_edits' in result else None,
-                            'seed': int(result['seed']), 'episodes': n, 'path': str(path),
+                            'seed': int(result['seed']), 'episodes': n,
                             'cpu_successes': int(round(t['cpu_success'] * n)),
                             'mjx_successes': int(round(t['mjx_success'] * n)),
                             'lengths': {k: v['length'] for k, v in t['per_episode'].items()} if 'per_episode' in t else None})
@@ -116,7 +115,6 @@ def pool(records) -> list[Pooled]:
         p.episodes += r['episodes']
         p.cpu_successes += r['cpu_successes']
         p.mjx_successes += r['mjx_successes']
-        p.files.append(pathlib.Path(r['path']).name)
         if p.lengths is not None and r['lengths'] is not None:
             for k in ('cpu', 'mjx'):
                 p.lengths[k] += r['lengths'][k]
