@@ -34,6 +34,7 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
 
     from vgfm_mjx.checkpointing import CheckpointError
+    from envs.interface import PhysicsOverflowError
     from vgfm_mjx.sweep import format_table, sweep
 
     try:
@@ -45,7 +46,7 @@ def main(argv=None) -> int:
             raise ValueError(f'--out-dir {args.out_dir!r} exists; choose a new folder (nothing is overwritten)')
         result = sweep(args.run_dir, args.flow_steps, args.checkpoint, args.episodes, args.eval_backend,
                        args.eval_workers, args.out_dir, args.eval_max_envs, args.eval_mjx_impl)
-    except (ValueError, CheckpointError) as e:
+    except (ValueError, CheckpointError, PhysicsOverflowError) as e:
         return fail(e)
     print(format_table(result))
     print(f"results and plots: {result['out_dir']}")

@@ -116,6 +116,7 @@ def _validate(cfg) -> None:
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     from vgfm_mjx.checkpointing import CheckpointError
+    from envs.interface import PhysicsOverflowError
     from vgfm_mjx.data.ogbench_data import DatasetMissingError
     from vgfm_mjx.runner import CONFIG_FILE, RunDirError, format_summary, train
     from vgfm_mjx.training import ConfigMismatchError, RunConfig, TrainingDivergedError
@@ -143,7 +144,8 @@ def main(argv=None) -> int:
         print(f'VGFM on {cfg.env_id}: {len(members)} members (seeds {list(cfg.seeds)} x alpha {list(cfg.alphas)} x '
               f'tasks {list(cfg.tasks)}), {cfg.steps} steps, run dir {run_dir}', file=sys.stderr)
         summary = train(cfg, run_dir, resume=args.resume, progress=not args.no_progress)
-    except (ValueError, RunDirError, ConfigMismatchError, CheckpointError, DatasetMissingError, TrainingDivergedError) as e:
+    except (ValueError, RunDirError, ConfigMismatchError, CheckpointError, DatasetMissingError, TrainingDivergedError,
+            PhysicsOverflowError) as e:
         return fail(e)
     print(format_summary(summary))
     print(f'run dir: {run_dir}')

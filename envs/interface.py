@@ -10,7 +10,32 @@ from typing import Any
 import flax.struct
 import jax
 import jax.numpy as jnp
+import numpy as np
 from mujoco import mjx
+
+# MuJoCo Warp overflow bits that are no buffer overflow: the solver's and line search's iteration limits (MuJoCo
+# stops there too), and sensors these ports do not have
+_NOT_OVERFLOWS = ('ITERATIONS', 'LS_ITERATIONS', 'CONTACT_MATCH', 'TACTILE')
+
+
+class PhysicsOverflowError(RuntimeError):
+    """MuJoCo Warp dropped contacts or constraint rows in a rollout: its buffers were too small."""
+
+
+def _overflow_flags() -> list:
+    from mujoco.mjx.third_party.mujoco_warp import OverflowType
+
+    return [f for f in OverflowType if f.name not in _NOT_OVERFLOWS]  # single bits (ALL is no member here)
+
+
+def _overflow_mask() -> int:
+    return sum(int(f) for f in _overflow_flags())
+
+
+def overflow_names(bits) -> str:
+    """MuJoCo Warp's overflow bits (any ints, or'ed together) as names: 'narrowphase, nefc'; '' for none."""
+    bits = int(np.bitwise_or.reduce(np.asarray(bits, np.int64).ravel(), initial=0))
+    return ', '.join(f.name.lower() for f in _overflow_flags() if bits & int(f))
 
 
 class EnvState(flax.struct.PyTreeNode):
@@ -56,6 +81,35 @@ class MjxEnv:
         """Called before tracing a program that steps `worlds` envs together: MuJoCo Warp sizes its shared
         contact buffer by it (blank_data); impl='jax' ignores it."""
         self.warp_batch = int(worlds)
+
+    def buffer_overflows(self, data) -> np.ndarray:
+        """Per world of batched mjx `data` (its batch shape), MuJoCo Warp's overflow bits for its buffers since
+        the world's reset, 0 where none overflowed (`overflow_names` reads them). Warp drops what does not fit
+        (contacts past naconmax, constraint rows past njmax, collision work past its buffers) and only prints a
+        warning; the bits are sticky until a reset, so a world's last state tells. MJX-JAX has fixed slots: 0."""
+        shape = np.shape(data.qpos)[:-1]
+        if self.impl != 'warp':
+            return np.zeros(shape, np.int64)
+        return np.asarray(data._impl.overflow).reshape(shape) & _overflow_mask()
+
+    def contacts_in_buffer(self, data) -> int:
+        """MuJoCo Warp: the contacts its last step put in the buffer that the worlds of `data` share (past its
+        size when it overflowed); 0 for MJX-JAX."""
+        return int(np.asarray(data._impl.nacon).reshape(-1)[0]) if self.impl == 'warp' else 0
+
+    def check_buffers(self, bits, worlds: int) -> None:
+        """Raise PhysicsOverflowError if any of `bits` (per episode, from buffer_overflows) is set, for a rollout
+        that stepped `worlds` worlds together."""
+        bad = int(np.count_nonzero(bits))
+        if bad:
+            raise PhysicsOverflowError(
+                f'MuJoCo Warp overflowed its buffers ({overflow_names(bits)}) in {bad} of {np.size(bits)} episodes of '
+                f'{self.env_id}: it dropped contacts or constraint rows, so these results are not OGBench\'s physics. '
+                f'Its buffers: {self.warp_contacts_per_world} contacts per world ({self.warp_contacts_per_world * worlds}'
+                f' for the {worlds} worlds stepped together) and {self.warp_constraints_per_world} constraint rows per '
+                'world. Rerun with larger ones: MJXBackend(warp_contacts_per_world=..., warp_constraints_per_world=...) '
+                '(envs.parity: --warp-contacts-per-world, --warp-constraints-per-world), or evaluate on OGBench\'s '
+                'own envs (train.py / eval.py: --eval-backend cpu).')
 
     def blank_data(self):
         """mjx.make_data for this env's impl (shapes only). Warp makes data from the MjModel, with its contact

@@ -124,6 +124,7 @@ def step_agreement(env, states: int, horizon: int, max_warmup: int, seed: int) -
             mismatch['reward'] = int((np.asarray(state.reward) != ref_rew[:, 0]).sum())
             mismatch['success'] = int((np.asarray(state.success) != ref_succ[:, 0]).sum())
             mismatch['terminated'] = int((np.asarray(state.terminated) != ref_term[:, 0]).sum())
+    env.check_buffers(env.buffer_overflows(state.data), states)
     return {'states': states, 'one_step_max_abs_err': first, 'one_step_mismatches': mismatch, 'open_loop': curve}
 
 
@@ -218,6 +219,7 @@ def rollout_statistics(env, episodes: int, steps: int, seed: int, batch: int = 0
         sl = slice(g * size, (g + 1) * size)
         data = rollout(data0 if groups == 1 else jax.tree.map(lambda x, sl=sl: x[sl], data0), acts[:, sl])
         mjx_ncon.append(contacts_within_margin(data, size))
+        env.check_buffers(env.buffer_overflows(data), size)
         final_qpos.append(np.asarray(data.qpos, np.float64))
     final_qpos, mjx_ncon = np.concatenate(final_qpos)[:episodes], np.concatenate(mjx_ncon)[:episodes]
     mjx_f = _locomotion_features(env, final_qpos, start_m, mjx_ncon)
@@ -236,13 +238,14 @@ def rollout_statistics(env, episodes: int, steps: int, seed: int, batch: int = 0
 def closed_loop_success(env_id: str, episodes: int, seed: int, workers: int | None = None,
                         noises: tuple[float, ...] | None = None, cpu_envs: int = CPU_ENVS,
                         world_batch: int = 0, min_world_batch: int = 0, impl: str = 'jax', precision: str = 'float64',
-                        tasks: tuple[int, ...] | None = None, cpu_model_edits: tuple[str, ...] = ()) -> list[dict]:
+                        tasks: tuple[int, ...] | None = None, cpu_model_edits: tuple[str, ...] = (),
+                        warp_buffers: dict | None = None) -> list[dict]:
     """Part 4 with OGBench's plan oracle, every task of env_id's dataset (or those numbered in `tasks`), both
     backends, one result per noise level. The MJX backend is built once; OGBench's side runs in chunks of at
     most `cpu_envs` environments (one task's episodes at a time): an OGBench manipulation env holds about
     230 MB, so the 1,000 episodes of five tasks at once would need 230 GB. `world_batch` > 0 steps the MJX
     worlds in groups of that size (`min_world_batch`: see MJXBackend.run); `impl` and `precision` choose the MJX
-    side's physics (MJXBackend).
+    side's physics (MJXBackend), `warp_buffers` its MuJoCo Warp buffer sizes (MJXBackend's warp_* arguments).
     `cpu_model_edits` (envs.model_edits names) replaces the MJX side by OGBench's CPU env with those edits to
     its model, driven by the same oracle noise streams as the reference: an ablation that measures what the
     edits alone change, apart from MJX's colliders and solver; the rows then name that side 'edited'."""
@@ -268,7 +271,7 @@ def closed_loop_success(env_id: str, episodes: int, seed: int, workers: int | No
         print(f'[closed loop {time.perf_counter() - t_start:7.1f} s] {msg}', file=sys.stderr, flush=True)
 
     mjx_backend = MJXBackend(env_ids, episodes, impl=impl, precision=precision, progress=False, world_batch=world_batch,
-                             min_world_batch=min_world_batch)
+                             min_world_batch=min_world_batch, **(warp_buffers or {}))
     phase(f'MJX backend built ({impl}, {len(env_ids)} tasks x {episodes} episodes)')
     env = mjx_backend.env
     task_index = mjx_backend.task_index
@@ -332,6 +335,8 @@ def closed_loop_success(env_id: str, episodes: int, seed: int, workers: int | No
                'seconds': times, 'cpu_envs_at_once': cpu_envs}
         res.update({'cpu_model_edits': list(cpu_model_edits)} if cpu_model_edits else
                    {'mjx_impl': impl, 'mjx_precision': precision})
+        if impl == 'warp' and not cpu_model_edits:  # how full Warp's contact buffer got (its size: warp_buffers)
+            res['warp_contacts_per_world_peak'] = round(mjx_backend.last_contacts_per_world_peak, 2)
         out.append(res)
     return out
 
@@ -383,6 +388,11 @@ def main(argv=None) -> int:
     p.add_argument('--cpu-model-edits', nargs='+', default=[], metavar='EDIT',
                    help="--closed-loop ablation: compare OGBench's CPU env with itself under these model edits "
                         f"(envs.model_edits: {' '.join(model_edits.EDITS)}) instead of with MJX")
+    p.add_argument('--warp-contacts-per-world', type=int, metavar='C',
+                   help="--impl warp: contact buffer slots per world (default: the port's warp_contacts_per_world); "
+                        'a run that overflows it stops with an error')
+    p.add_argument('--warp-constraints-per-world', type=int, metavar='R',
+                   help="--impl warp: constraint rows per world (default: the port's warp_constraints_per_world)")
     p.add_argument('--seed', type=int, default=0)
     p.add_argument('--json', help='write the result here too')
     args = p.parse_args(argv)
@@ -396,12 +406,19 @@ def _run(args) -> int:
     except registry.UnknownEnvError as e:
         print(f'error: {e}', file=sys.stderr)
         return 2
+    warp_buffers = {k: v for k, v in (('warp_contacts_per_world', args.warp_contacts_per_world),
+                                      ('warp_constraints_per_world', args.warp_constraints_per_world)) if v is not None}
+    for k, v in warp_buffers.items():
+        setattr(env, k, v)
     env.size_for_batch(max(1, args.resets, args.states, args.rollouts[0]))  # the largest batch stepped together
     out = {'env_id': args.env_id, 'impl': args.impl, 'platform': jax.default_backend(),
            'device': str(jax.devices()[0].device_kind), 'dtype': str(jnp.zeros(()).dtype),
            'seed': args.seed}  # runs of other seeds are independent samples (envs.parity_record pools them)
     if args.env_id.startswith(('cube-', 'scene-')):  # which version of the JAX model (docs/parity.md finding 31)
         out['mjx_model_edits'] = model_edits.recorded(args.impl)
+    if args.impl == 'warp':  # its buffer sizes (a run that overflowed them stopped with PhysicsOverflowError)
+        out['warp_buffers'] = {'contacts_per_world': env.warp_contacts_per_world,
+                               'constraints_per_world': env.warp_constraints_per_world}
     if args.resets:
         t0 = time.perf_counter()
         out['reset'] = reset_statistics(env, args.resets, args.seed)
@@ -432,7 +449,8 @@ def _run(args) -> int:
                                                  tuple(args.oracle_noise), cpu_envs=args.cpu_envs,
                                                  world_batch=rollout_batch, min_world_batch=args.rollout_batch_min,
                                                  impl=args.impl, precision=args.precision,
-                                                 tasks=args.tasks, cpu_model_edits=tuple(args.cpu_model_edits))
+                                                 tasks=args.tasks, cpu_model_edits=tuple(args.cpu_model_edits),
+                                                 warp_buffers=warp_buffers)
         for res in out['closed_loop']:
             b = res['sides'][1]
             print(f"closed loop ({res['policy']}, {args.closed_loop} episodes per task, seconds {res['seconds']}"

@@ -258,26 +258,27 @@ def test_host_policy_rollout_repacks_running_worlds_without_changing_results():
     import jax
     import jax.numpy as jnp
 
-    from envs.interface import EnvState
+    from envs.interface import EnvState, MjxEnv
     from vgfm_mjx.evaluation.mjx import MJXBackend
 
     class Data(flax.struct.PyTreeNode):
         x: jax.Array
         limit: jax.Array
+        qpos: jax.Array  # MjxEnv reads its batch shape
 
         def where(self, keep_old, old):
             return jax.tree.map(lambda n, o: jnp.where(keep_old, o, n), self, old)
 
-    class ToyEnv:  # an episode lasts `limit` steps; success when the summed actions end above 0
+    class ToyEnv(MjxEnv):  # an episode lasts `limit` steps; success when the summed actions end above 0
         def size_for_batch(self, worlds):
             sizes[config].append(worlds)
 
         def reset_task(self, key, task):
             limit = jax.random.randint(key, (), 1, 13)
-            return EnvState.initial(Data(jnp.zeros(()), limit), jnp.stack([0.0, limit, task]).astype(jnp.float32), {})
+            return EnvState.initial(Data(jnp.zeros(()), limit, jnp.zeros(1)), jnp.stack([0.0, limit, task]).astype(jnp.float32), {})
 
         def step(self, state, action):
-            data = Data(state.data.x + action[0], state.data.limit)
+            data = state.data.replace(x=state.data.x + action[0])
             step = state.step + 1
             done = step >= data.limit
             return state.replace(data=data, obs=jnp.stack([data.x, data.limit, state.obs[2]]), step=step, done=done,

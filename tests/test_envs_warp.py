@@ -53,6 +53,43 @@ def test_mjx_backend_steps_and_freezes_warp_worlds_like_the_env():
     assert carry[3].tolist() == [[[3, 2]]]
 
 
+def test_warp_buffer_overflow_stops_the_rollout_and_buffer_size_changes_nothing_else():
+    """MuJoCo Warp drops contacts that do not fit its shared buffer and only prints a warning: a rollout that
+    overflows it raises PhysicsOverflowError naming the buffer (host-policy and jitted rollouts alike). Below
+    that, the buffer's size changes nothing: worlds stepped with room for 16 or 64 contacts each agree exactly."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from envs.interface import PhysicsOverflowError
+    from vgfm_mjx.evaluation.mjx import MJXBackend
+
+    env_id = 'cube-single-play-singletask-task2-v0'
+    seeds = np.arange(2).reshape(1, 2)
+    tight = MJXBackend([env_id], episodes=2, impl='warp', max_steps=2, progress=False, warp_contacts_per_world=2)
+    with pytest.raises(PhysicsOverflowError, match=r'narrowphase.* 2 of 2 episodes.*2 contacts per world \(4 for the 2'):
+        tight.run(lambda obs, key: np.zeros(obs.shape[:2] + (5,)), seeds, jax.random.PRNGKey(0))
+    with pytest.raises(PhysicsOverflowError, match='narrowphase'):
+        tight.run_many([lambda params, obs, keys: jnp.zeros(obs.shape[:2] + (5,))], None, seeds, jax.random.PRNGKey(0))
+
+    obs = {}
+    for per_world in (16, 64):
+        roomy = MJXBackend([env_id], episodes=2, impl='warp', max_steps=2, progress=False,
+                           warp_contacts_per_world=per_world)
+        if per_world == 16:  # room enough: no error
+            roomy.run(lambda obs, key: np.zeros(obs.shape[:2] + (5,)), seeds, jax.random.PRNGKey(0))
+            assert 4 <= roomy.last_contacts_per_world_peak <= 16  # the cube on the floor, at least
+        env = roomy.env
+        env.size_for_batch(3)
+        state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(3), 3))
+        step = jax.jit(jax.vmap(env.step))
+        for a in jax.random.uniform(jax.random.PRNGKey(4), (3, 3, 5), minval=-1, maxval=1):
+            state = step(state, a)
+        assert not env.buffer_overflows(state.data).any()
+        obs[per_world] = np.asarray(state.obs)
+    np.testing.assert_array_equal(obs[16], obs[64])
+
+
 def test_warp_plane_capsule_contact_frame_is_c_mujocos():
     """With envs.physics_warp, MuJoCo Warp's plane-capsule contacts of a steep capsule (70 degrees, where Warp's
     own code falls back to a fixed tangent) have C MuJoCo's frames, distances and points."""

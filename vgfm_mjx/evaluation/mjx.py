@@ -30,12 +30,15 @@ class MJXBackend:
 
     def __init__(self, env_ids: list[str], episodes: int, impl: str = 'jax', max_steps: int | None = None,
                  precision: str | None = None, chunk_steps: int = 25, progress: bool = True, world_batch: int = 0,
-                 min_world_batch: int = 0):
+                 min_world_batch: int = 0, warp_contacts_per_world: int | None = None,
+                 warp_constraints_per_world: int | None = None):
         """env_ids: one OGBench singletask id per member (one dataset); `max_steps` shortens the time limit
         (tests only; results then differ from OGBench's protocol). `precision` defaults to the impl's: float64
         for 'jax', float32 for 'warp' (the only one MuJoCo Warp has). `chunk_steps` control steps run per device
         call (see `_programs`). `world_batch` > 0 steps `run`'s worlds in groups of that size, and
-        `min_world_batch` lets `run` halve a last group down to that size as its episodes end (see `run`)."""
+        `min_world_batch` lets `run` halve a last group down to that size as its episodes end (see `run`).
+        `warp_contacts_per_world` and `warp_constraints_per_world` override the env's MuJoCo Warp buffer sizes
+        (envs.interface.MjxEnv); a rollout that overflows them raises envs.interface.PhysicsOverflowError."""
         from envs import registry
 
         precision = precision or ('float32' if impl == 'warp' else 'float64')
@@ -56,6 +59,10 @@ class MJXBackend:
         own = {env_ids[0]: self.env.task_id}
         for env_id in set(env_ids) - set(own):
             own[env_id] = registry.task_number(env_id) or registry.make(env_id, impl=impl).task_id
+        if warp_contacts_per_world is not None:
+            self.env.warp_contacts_per_world = int(warp_contacts_per_world)
+        if warp_constraints_per_world is not None:
+            self.env.warp_constraints_per_world = int(warp_constraints_per_world)
         self.task_index = np.asarray([own[e] - 1 for e in env_ids], np.int32)
         self.num_members = len(env_ids)
         self.episodes = episodes
@@ -66,6 +73,7 @@ class MJXBackend:
         self.min_world_batch = int(min_world_batch)
         self._compiled = {}
         self.last_compile_s = 0.0  # compile time of the last run_many (0 when it reused a program)
+        self.last_contacts_per_world_peak = 0.0  # of the last `run` (MuJoCo Warp's buffer use; 0 for MJX-JAX)
 
     def _precision(self):
         """x64 for the env's model, tracing and execution (the model must be uploaded in the same mode)."""
@@ -162,9 +170,12 @@ class MJXBackend:
 
             carries, slots = start_groups(np.arange(n), size)
             obs = success = length = None
+            overflow = np.zeros(n, np.int64)  # per episode, read each step: repacking drops finished worlds
+            largest = size  # groups only shrink
+            peak = 0.0  # MuJoCo Warp: the most contacts per world a group's buffer held after a step
 
             def read_back():  # every group's slots into per-episode host arrays (idle slots are -1)
-                nonlocal obs, success, length
+                nonlocal obs, success, length, peak
                 for c, s in zip(carries, slots):
                     own = s >= 0
                     o = np.asarray(c[0].obs).reshape(len(s), -1)
@@ -173,6 +184,8 @@ class MJXBackend:
                     obs[s[own]] = o[own]
                     success[s[own]] = np.asarray(c[2]).reshape(-1)[own]
                     length[s[own]] = np.asarray(c[3]).reshape(-1)[own]
+                    overflow[s[own]] = self.env.buffer_overflows(c[0].data).reshape(-1)[own]
+                    peak = max(peak, self.env.contacts_in_buffer(c[0].data) / len(s))
                 return [np.asarray(c[1]).reshape(-1) & (s >= 0) for c, s in zip(carries, slots)]
 
             for t in range(self.max_episode_steps):
@@ -198,6 +211,8 @@ class MJXBackend:
                         acts = actions[np.where(s >= 0, s, 0)].reshape(1, size, 1, -1)
                         carries[c] = advance(carry, jnp.asarray(acts), jnp.int32(t))
             read_back()
+            self.env.check_buffers(overflow, largest)
+            self.last_contacts_per_world_peak = peak
             return {'success': success.reshape(M, E), 'length': length.reshape(M, E)}
 
     def run_many(self, policies, actor_params, episode_seeds: np.ndarray, key) -> list[dict]:
@@ -239,6 +254,7 @@ class MJXBackend:
                     if remaining == 0:
                         break
             success, length = np.asarray(carry[2]).astype(np.float32), np.asarray(carry[3])
+            self.env.check_buffers(self.env.buffer_overflows(carry[0].data), total)
         return [{'success': success[i], 'length': length[i]} for i in range(len(policies))]
 
     def close(self) -> None:
