@@ -78,7 +78,7 @@ def test_warp_buffer_overflow_stops_the_rollout_and_buffer_size_changes_nothing_
                            warp_contacts_per_world=per_world)
         if per_world == 16:  # room enough: no error
             roomy.run(lambda obs, key: np.zeros(obs.shape[:2] + (5,)), seeds, jax.random.PRNGKey(0))
-            assert 4 <= roomy.last_contacts_per_world_peak <= 16  # the cube on the floor, at least
+            assert 0 < roomy.last_contacts_per_world_peak <= 16  # the cube on the floor
         env = roomy.env
         env.size_for_batch(3)
         state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(3), 3))

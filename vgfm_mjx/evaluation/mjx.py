@@ -190,6 +190,7 @@ class MJXBackend:
 
             for t in range(self.max_episode_steps):
                 running = read_back()
+                self.env.check_buffers(overflow, largest)  # at once: a long rollout with dropped contacts is lost anyway
                 alive = int(sum(r.sum() for r in running))
                 if alive == 0:
                     break
