@@ -5,6 +5,7 @@
 
 from __future__ import annotations
 
+import functools
 from typing import Any
 
 import flax.struct
@@ -22,12 +23,14 @@ class PhysicsOverflowError(RuntimeError):
     """MuJoCo Warp dropped contacts or constraint rows in a rollout: its buffers were too small."""
 
 
-def _overflow_flags() -> list:
+@functools.cache  # read on every control step of a host rollout
+def _overflow_flags() -> tuple:
     from mujoco.mjx.third_party.mujoco_warp import OverflowType
 
-    return [f for f in OverflowType if f.name not in _NOT_OVERFLOWS]  # single bits (ALL is no member here)
+    return tuple(f for f in OverflowType if f.name not in _NOT_OVERFLOWS)  # single bits (ALL is no member here)
 
 
+@functools.cache
 def _overflow_mask() -> int:
     return sum(int(f) for f in _overflow_flags())
 
