@@ -80,6 +80,14 @@ class MjxEnv:
     def step(self, state: EnvState, action: jax.Array) -> EnvState:
         raise NotImplementedError
 
+    def set_warp_buffers(self, contacts_per_world: int | None = None, constraints_per_world: int | None = None):
+        """Override MuJoCo Warp's buffer sizes (None keeps the port's); before tracing, since blank_data reads
+        them. A rollout that overflows them raises PhysicsOverflowError (check_buffers)."""
+        if contacts_per_world is not None:
+            self.warp_contacts_per_world = int(contacts_per_world)
+        if constraints_per_world is not None:
+            self.warp_constraints_per_world = int(constraints_per_world)
+
     def size_for_batch(self, worlds: int) -> None:
         """Called before tracing a program that steps `worlds` envs together: MuJoCo Warp sizes its shared
         contact buffer by it (blank_data); impl='jax' ignores it."""

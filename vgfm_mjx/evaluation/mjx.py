@@ -59,10 +59,7 @@ class MJXBackend:
         own = {env_ids[0]: self.env.task_id}
         for env_id in set(env_ids) - set(own):
             own[env_id] = registry.task_number(env_id) or registry.make(env_id, impl=impl).task_id
-        if warp_contacts_per_world is not None:
-            self.env.warp_contacts_per_world = int(warp_contacts_per_world)
-        if warp_constraints_per_world is not None:
-            self.env.warp_constraints_per_world = int(warp_constraints_per_world)
+        self.env.set_warp_buffers(warp_contacts_per_world, warp_constraints_per_world)
         self.task_index = np.asarray([own[e] - 1 for e in env_ids], np.int32)
         self.num_members = len(env_ids)
         self.episodes = episodes
