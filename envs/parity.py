@@ -406,9 +406,9 @@ def _run(args) -> int:
     except registry.UnknownEnvError as e:
         print(f'error: {e}', file=sys.stderr)
         return 2
-    warp_buffers = {'warp_contacts_per_world': args.warp_contacts_per_world,  # MJXBackend's arguments (None: keep)
-                    'warp_constraints_per_world': args.warp_constraints_per_world}
-    env.set_warp_buffers(*warp_buffers.values())
+    env.set_warp_buffers(args.warp_contacts_per_world, args.warp_constraints_per_world)  # None keeps the port's
+    warp_buffers = {'warp_contacts_per_world': args.warp_contacts_per_world,  # the same, for closed_loop_success's
+                    'warp_constraints_per_world': args.warp_constraints_per_world}  # own MJXBackend
     env.size_for_batch(max(1, args.resets, args.states, args.rollouts[0]))  # the largest batch stepped together
     out = {'env_id': args.env_id, 'impl': args.impl, 'platform': jax.default_backend(),
            'device': str(jax.devices()[0].device_kind), 'dtype': str(jnp.zeros(()).dtype),
