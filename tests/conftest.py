@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import os
+import shutil
+import tempfile
 import warnings
 
 import numpy as np
@@ -11,6 +13,19 @@ import pytest
 os.environ.setdefault('MUJOCO_GL', 'egl')
 os.environ.setdefault('XLA_FLAGS', '--xla_force_host_platform_device_count=1')
 warnings.filterwarnings('ignore', module='gymnasium')
+
+# One XLA compilation cache for the whole test session, in a fresh directory (nothing carries over between
+# sessions): tests that build the same program afresh (a new env or jit closure, train.py in a subprocess) then
+# compile it once. An environment variable, not jax.config, so that the subprocesses share it too.
+# VGFM_TEST_COMPILE_CACHE=DIR keeps a cache of your own across sessions instead.
+_OWN_CACHE = 'VGFM_TEST_COMPILE_CACHE' in os.environ
+os.environ['JAX_COMPILATION_CACHE_DIR'] = (os.environ['VGFM_TEST_COMPILE_CACHE'] if _OWN_CACHE
+                                           else tempfile.mkdtemp(prefix='vgfm-test-xla-cache-'))
+
+
+def pytest_unconfigure(config):
+    if not _OWN_CACHE:
+        shutil.rmtree(os.environ['JAX_COMPILATION_CACHE_DIR'], ignore_errors=True)
 
 
 def write_random_dataset(path: str, env_id: str, episodes: int, steps: int, seed: int = 0) -> None:
