@@ -19,13 +19,13 @@ warnings.filterwarnings('ignore', module='gymnasium')
 # compile it once. An environment variable, not jax.config, so that the subprocesses share it too.
 # VGFM_TEST_COMPILE_CACHE=DIR keeps a cache of your own across sessions instead.
 _OWN_CACHE = 'VGFM_TEST_COMPILE_CACHE' in os.environ
-os.environ['JAX_COMPILATION_CACHE_DIR'] = (os.environ['VGFM_TEST_COMPILE_CACHE'] if _OWN_CACHE
-                                           else tempfile.mkdtemp(prefix='vgfm-test-xla-cache-'))
+_CACHE_DIR = os.environ['VGFM_TEST_COMPILE_CACHE'] if _OWN_CACHE else tempfile.mkdtemp(prefix='vgfm-test-xla-cache-')
+os.environ['JAX_COMPILATION_CACHE_DIR'] = _CACHE_DIR
 
 
 def pytest_unconfigure(config):
-    if not _OWN_CACHE:
-        shutil.rmtree(os.environ['JAX_COMPILATION_CACHE_DIR'], ignore_errors=True)
+    if not _OWN_CACHE:  # the directory made above, whatever a test did to os.environ since
+        shutil.rmtree(_CACHE_DIR, ignore_errors=True)
 
 
 def write_random_dataset(path: str, env_id: str, episodes: int, steps: int, seed: int = 0) -> None:
