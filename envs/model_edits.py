@@ -147,14 +147,39 @@ def _volume(points: np.ndarray) -> float:
     return float(np.prod(points.max(axis=0) - points.min(axis=0))) if len(points) else 0.0
 
 
+def _cut_volume(points: np.ndarray, axis: int, c: float) -> float:
+    """The summed box volumes of the two parts a cut x[axis] = c makes, each part's points plus `_crossings`:
+    the same numbers, from the crossings' bounds per axis rather than the crossing points themselves (below x
+    above of them, for every candidate plane)."""
+    x = points[:, axis]
+    below, above = points[x < c], points[x >= c]
+    bounds = []
+    if len(below) and len(above):
+        s = (c - below[:, None, axis]) / (above[None, :, axis] - below[:, None, axis])
+        for j in range(3):
+            v = np.full(1, c) if j == axis else below[:, None, j] + s * (above[None, :, j] - below[:, None, j])
+            bounds.append((v.min(), v.max()))
+    total = 0.0
+    for side in (points[x <= c], points[x >= c]):
+        if not len(side) and not bounds:
+            continue
+        lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
+        if len(side):
+            lo, hi = side.min(axis=0), side.max(axis=0)
+        if bounds:
+            lo = np.minimum(lo, [b[0] for b in bounds])
+            hi = np.maximum(hi, [b[1] for b in bounds])
+        total += float(np.prod(hi - lo))
+    return total
+
+
 def _best_cut(points: np.ndarray, cuts: int):
     """(volume of the two parts' boxes, axis, plane) of the best cut of one part, or None if it is flat."""
     best = None
     for axis in range(3):
         x = points[:, axis]
         for c in np.linspace(x.min(), x.max(), cuts + 1)[1:-1]:
-            cross = _crossings(points, axis, c)
-            vol = _volume(np.concatenate([points[x <= c], cross])) + _volume(np.concatenate([points[x >= c], cross]))
+            vol = _cut_volume(points, axis, c)
             if best is None or vol < best[0]:
                 best = (vol, axis, c)
     return best
@@ -171,17 +196,21 @@ def _hull_points(points: np.ndarray) -> np.ndarray:
 
 def _hull_boxes(vert: np.ndarray, n: int, cuts: int) -> list[tuple[np.ndarray, np.ndarray]]:
     parts = [vert]
+    best = [_best_cut(vert, cuts)]  # per part; a part keeps its best cut until it is split
     for _ in range(n - 1):
-        options = [(_volume(p) - cut[0], k, cut) for k, p in enumerate(parts) if (cut := _best_cut(p, cuts))]
+        options = [(_volume(p) - cut[0], k, cut) for k, (p, cut) in enumerate(zip(parts, best)) if cut]
         if not options:
             break
         gain, k, (_, axis, c) = max(options, key=lambda o: o[0])
         if gain <= 0:
             break
         p = parts.pop(k)
+        best.pop(k)
         cross = _crossings(p, axis, c)
-        parts += [_hull_points(np.concatenate([p[p[:, axis] <= c], cross])),
-                  _hull_points(np.concatenate([p[p[:, axis] >= c], cross]))]
+        new = [_hull_points(np.concatenate([p[p[:, axis] <= c], cross])),
+               _hull_points(np.concatenate([p[p[:, axis] >= c], cross]))]
+        parts += new
+        best += [_best_cut(q, cuts) for q in new]
     return [(p.min(axis=0), p.max(axis=0)) for p in parts]
 
 

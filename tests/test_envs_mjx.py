@@ -166,28 +166,6 @@ def test_success_timing_matches_ogbench_with_cube_on_goal(cube_env):
     assert timeline == [False, True]  # 'pre': the first step still reports the cached (reset) success
 
 
-def test_mjx_backend_rolls_out_members_and_flow_steps(cube_env):
-    """Two members on different tasks, two T values, one jitted rollout (shortened time limit, run in chunks
-    of 2 steps, so the last chunk's padding step must change nothing)."""
-    import jax
-
-    from vgfm_mjx.agents.vgfm import VGFM, VGFMConfig
-    from vgfm_mjx.evaluation import episode_seeds, evaluate
-    from vgfm_mjx.evaluation.mjx import MJXBackend
-
-    backend = MJXBackend(['cube-single-play-singletask-task2-v0', 'cube-single-play-singletask-task4-v0'], 2,
-                         max_steps=3, chunk_steps=2, progress=False)
-    assert backend.task_index.tolist() == [1, 3]
-    agent = VGFM(VGFMConfig(hidden_dims=(16,)), cube_env.observation_size, 5)
-    params = jax.vmap(lambda k: agent.init(k, 1.0, 1).actor_params)(jax.random.split(jax.random.PRNGKey(0), 2))
-    seeds = episode_seeds([0, 1], 2, eval_round=0)
-    res = evaluate(backend, agent, params, [1, 2], jax.random.PRNGKey(0), seeds)
-    assert set(res) == {1, 2}
-    for r in res.values():
-        assert r['success'].shape == (2, 2) and r['length'].shape == (2, 2)
-        assert (r['length'] == 3).all() and (r['success'] == 0).all()
-
-
 def test_task_number():
     assert registry.task_number('cube-double-play-singletask-task3-v0') == 3
     assert registry.task_number('cube-double-play-singletask-v0') is None
@@ -250,16 +228,14 @@ def test_host_policy_rollout_in_world_groups_equals_one_program(cube_env):
     assert (results[0]['length'] == 2).all()
 
 
-def test_host_policy_rollout_repacks_running_worlds_without_changing_results():
-    """MJXBackend.run repacks running worlds into fewer (and halved) groups as episodes end at different
-    times: every step the policy sees the same observations, and the episodes end with the same results, as
-    in one program of all worlds (a toy env with random episode lengths, so no physics to compile)."""
+def _toy_env(steps_per_task=0):
+    """An MjxEnv with no physics to compile: an episode lasts `limit` steps, drawn at reset (1..12, plus
+    `steps_per_task` times the task index); x sums the first action component; success when an episode ends with x > 0. obs: (x, limit, task)."""
     import flax.struct
     import jax
     import jax.numpy as jnp
 
     from envs.interface import EnvState, MjxEnv
-    from vgfm_mjx.evaluation.mjx import MJXBackend
 
     class Data(flax.struct.PyTreeNode):
         x: jax.Array
@@ -269,12 +245,17 @@ def test_host_policy_rollout_repacks_running_worlds_without_changing_results():
         def where(self, keep_old, old):
             return jax.tree.map(lambda n, o: jnp.where(keep_old, o, n), self, old)
 
-    class ToyEnv(MjxEnv):  # an episode lasts `limit` steps; success when the summed actions end above 0
+    class ToyEnv(MjxEnv):
+        observation_size, action_size = 3, 5
+
+        def __init__(self):
+            self.sizes = []  # the batch sizes programs were traced for
+
         def size_for_batch(self, worlds):
-            sizes[config].append(worlds)
+            self.sizes.append(worlds)
 
         def reset_task(self, key, task):
-            limit = jax.random.randint(key, (), 1, 13)
+            limit = jax.random.randint(key, (), 1, 13) + steps_per_task * task
             return EnvState.initial(Data(jnp.zeros(()), limit, jnp.zeros(1)), jnp.stack([0.0, limit, task]).astype(jnp.float32), {})
 
         def step(self, state, action):
@@ -284,23 +265,96 @@ def test_host_policy_rollout_repacks_running_worlds_without_changing_results():
             return state.replace(data=data, obs=jnp.stack([data.x, data.limit, state.obs[2]]), step=step, done=done,
                                  success=done & (data.x > 0))
 
-    def backend(batch, smallest):
-        b = MJXBackend.__new__(MJXBackend)
-        b.env, b.precision, b._compiled = ToyEnv(), 'float32', {}
-        b.num_members, b.episodes, b.task_index = 2, 7, np.asarray([0, 3], np.int32)
-        b.max_episode_steps, b.world_batch, b.min_world_batch = 12, batch, smallest
-        return b
+    return ToyEnv()
+
+
+def _toy_backend(task_index, episodes, max_steps, chunk_steps=25, world_batch=0, min_world_batch=0, steps_per_task=0):
+    from vgfm_mjx.evaluation.mjx import MJXBackend
+
+    b = MJXBackend.__new__(MJXBackend)  # what __init__ sets, with the toy env instead of a registry port
+    b.env, b.precision, b._compiled, b.progress, b.last_compile_s = _toy_env(steps_per_task), 'float32', {}, False, 0.0
+    b.num_members, b.episodes, b.task_index = len(task_index), episodes, np.asarray(task_index, np.int32)
+    b.max_episode_steps, b.chunk_steps = max_steps, chunk_steps
+    b.world_batch, b.min_world_batch = world_batch, min_world_batch
+    return b
+
+
+def test_mjx_backend_rolls_out_members_and_flow_steps():
+    """evaluate() through MJXBackend.run_many, on the toy env: two members on different tasks, two T values, one
+    jitted rollout. Episodes end at their own steps and stay frozen (length = the reset's limit, capped by the time
+    limit), every T starts from the same resets, and results do not depend on the chunk size (a last chunk's
+    padding steps change nothing). The cube port's version is the slow test below."""
+    import jax
+
+    from vgfm_mjx.agents.vgfm import VGFM, VGFMConfig
+    from vgfm_mjx.evaluation import episode_seeds, evaluate
+
+    task_index, episodes, limit = [1, 3], 6, 12
+    agent = VGFM(VGFMConfig(hidden_dims=(16,)), 3, 5)
+    params = jax.jit(jax.vmap(lambda k: agent.init(k, 1.0, 1).actor_params))(jax.random.split(jax.random.PRNGKey(0), 2))
+    seeds = episode_seeds([0, 1], episodes, eval_round=0)
+    results = {}
+    for chunk in (5, 12):  # 12 = 5 + 5 + 2: the last chunk pads 3 steps
+        backend = _toy_backend(task_index, episodes, limit, chunk_steps=chunk, steps_per_task=2)
+        results[chunk] = evaluate(backend, agent, params, [1, 2], jax.random.PRNGKey(0), seeds)
+        assert backend.env.sizes == [2 * 2 * episodes]  # one program for all T x members x episodes
+    env = _toy_env(steps_per_task=2)
+    reset_limit = np.array([[int(env.reset_task(jax.random.PRNGKey(int(s)), t).data.limit) for s in row]
+                            for row, t in zip(seeds, task_index)])
+    for res in results.values():
+        assert set(res) == {1, 2}
+        for r in res.values():
+            assert r['success'].shape == r['length'].shape == (2, episodes)
+            np.testing.assert_array_equal(r['length'], np.minimum(reset_limit, limit))
+    assert (reset_limit > limit).any() and len(set(reset_limit.ravel().tolist())) > 4  # capped and varied
+    for t in (1, 2):
+        for k in ('success', 'length'):
+            np.testing.assert_array_equal(results[5][t][k], results[12][t][k])
+    success = np.stack([results[5][t]['success'] for t in (1, 2)])
+    assert 0 < success.mean() < 1  # the policies' actions decide success
+
+
+@pytest.mark.slow  # the cube port's rollout programs: about 4 minutes to compile on 2 CPU cores
+def test_mjx_backend_rolls_out_the_cube_port(cube_env):
+    """Two members on different tasks, two T values, one jitted rollout of the cube port (shortened time limit,
+    run in chunks of 2 steps, so the last chunk's padding step must change nothing)."""
+    import jax
+
+    from vgfm_mjx.agents.vgfm import VGFM, VGFMConfig
+    from vgfm_mjx.evaluation import episode_seeds, evaluate
+    from vgfm_mjx.evaluation.mjx import MJXBackend
+
+    backend = MJXBackend(['cube-single-play-singletask-task2-v0', 'cube-single-play-singletask-task4-v0'], 2,
+                         max_steps=3, chunk_steps=2, progress=False)
+    assert backend.task_index.tolist() == [1, 3]
+    agent = VGFM(VGFMConfig(hidden_dims=(16,)), cube_env.observation_size, 5)
+    params = jax.vmap(lambda k: agent.init(k, 1.0, 1).actor_params)(jax.random.split(jax.random.PRNGKey(0), 2))
+    seeds = episode_seeds([0, 1], 2, eval_round=0)
+    res = evaluate(backend, agent, params, [1, 2], jax.random.PRNGKey(0), seeds)
+    assert set(res) == {1, 2}
+    for r in res.values():
+        assert r['success'].shape == (2, 2) and r['length'].shape == (2, 2)
+        assert (r['length'] == 3).all() and (r['success'] == 0).all()
+
+
+def test_host_policy_rollout_repacks_running_worlds_without_changing_results():
+    """MJXBackend.run repacks running worlds into fewer (and halved) groups as episodes end at different
+    times: every step the policy sees the same observations, and the episodes end with the same results, as
+    in one program of all worlds (the toy env, with random episode lengths, so no physics to compile)."""
+    import jax
 
     seeds = np.arange(14).reshape(2, 7) * 7919
     seen, results, sizes = {}, {}, {}
     for config in ((0, 0), (4, 0), (4, 1)):
-        seen[config], sizes[config] = [], []
+        seen[config] = []
 
         def policy(obs, key, seen=seen[config]):  # deterministic in obs
             seen.append(obs.copy())
             return np.sin(3 * obs[..., :1] + obs[..., 1:2] + obs[..., 2:3]) * np.ones((1, 1, 5))
 
-        results[config] = backend(*config).run(policy, seeds, jax.random.PRNGKey(0))
+        backend = _toy_backend([0, 3], 7, 12, world_batch=config[0], min_world_batch=config[1])
+        results[config] = backend.run(policy, seeds, jax.random.PRNGKey(0))
+        sizes[config] = backend.env.sizes
     lengths = results[(0, 0)]['length']
     assert len(set(lengths.ravel().tolist())) > 4  # episodes end at many different steps
     assert 0 < results[(0, 0)]['success'].mean() < 1

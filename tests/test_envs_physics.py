@@ -233,8 +233,9 @@ def test_line_search_runs_only_for_worlds_still_solving():
     model = mujoco.MjModel.from_xml_string(xml)
     with jax.enable_x64(True):
         mx = mjx.put_model(model, impl='jax')
-        d = mjx.forward(mx, mjx.make_data(mx).replace(qvel=jnp.array([0.3, 0.0, -0.5, 0.0, 0.2, 0.0])))
-        ctx = solver.Context.create(mx, d.replace(qacc=d.qacc_smooth))  # where MJX's solve starts (no warm start)
+        # jitted: MJX's forward pass run eagerly takes several times its compile time on the CPU
+        d = jax.jit(mjx.forward)(mx, mjx.make_data(mx).replace(qvel=jnp.array([0.3, 0.0, -0.5, 0.0, 0.2, 0.0])))
+        ctx = jax.jit(solver.Context.create)(mx, d.replace(qacc=d.qacc_smooth))  # where MJX's solve starts (no warm start)
         flags = []
         real = physics._mjx_linesearch
 
