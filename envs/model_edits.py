@@ -132,45 +132,32 @@ def hull_boxes(vert: np.ndarray, n: int, cuts: int = SLAB_CUTS) -> list[tuple[np
     return [(lo.copy(), hi.copy()) for lo, hi in _BOX_CACHE[key]]
 
 
-def _crossings(points: np.ndarray, axis: int, c: float) -> np.ndarray:
-    """Where the segments between the points below and above the plane x[axis] = c cross it."""
+def _crossing_coordinates(points: np.ndarray, axis: int, c: float) -> list[np.ndarray] | None:
+    """Per coordinate, (below x above) where the segments between the points below and above the plane
+    x[axis] = c cross it (None if one side is empty)."""
     below, above = points[points[:, axis] < c], points[points[:, axis] >= c]
     if not len(below) or not len(above):
-        return points[:0]
+        return None
     s = (c - below[:, None, axis]) / (above[None, :, axis] - below[:, None, axis])
-    cross = (below[:, None] + s[..., None] * (above[None] - below[:, None])).reshape(-1, 3)
-    cross[:, axis] = c
-    return cross
+    return [np.broadcast_to(c, s.shape) if j == axis else below[:, None, j] + s * (above[None, :, j] - below[:, None, j])
+            for j in range(3)]
+
+
+def _crossings(points: np.ndarray, axis: int, c: float) -> np.ndarray:
+    """Where the segments between the points below and above the plane x[axis] = c cross it."""
+    coords = _crossing_coordinates(points, axis, c)
+    return points[:0] if coords is None else np.stack(coords, axis=-1).reshape(-1, 3)
+
+
+def _crossing_corners(points: np.ndarray, axis: int, c: float) -> np.ndarray:
+    """The two corners of the crossings' bounding box (none if there are no crossings): the same bounds as
+    `_crossings`' points, without building below x above of them for every candidate plane."""
+    coords = _crossing_coordinates(points, axis, c)
+    return points[:0] if coords is None else np.array([[v.min() for v in coords], [v.max() for v in coords]])
 
 
 def _volume(points: np.ndarray) -> float:
     return float(np.prod(points.max(axis=0) - points.min(axis=0))) if len(points) else 0.0
-
-
-def _cut_volume(points: np.ndarray, axis: int, c: float) -> float:
-    """The summed box volumes of the two parts a cut x[axis] = c makes, each part's points plus `_crossings`:
-    the same numbers, from the crossings' bounds per axis rather than the crossing points themselves (below x
-    above of them, for every candidate plane)."""
-    x = points[:, axis]
-    below, above = points[x < c], points[x >= c]
-    bounds = []
-    if len(below) and len(above):
-        s = (c - below[:, None, axis]) / (above[None, :, axis] - below[:, None, axis])
-        for j in range(3):
-            v = np.full(1, c) if j == axis else below[:, None, j] + s * (above[None, :, j] - below[:, None, j])
-            bounds.append((v.min(), v.max()))
-    total = 0.0
-    for side in (points[x <= c], points[x >= c]):
-        if not len(side) and not bounds:
-            continue
-        lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
-        if len(side):
-            lo, hi = side.min(axis=0), side.max(axis=0)
-        if bounds:
-            lo = np.minimum(lo, [b[0] for b in bounds])
-            hi = np.maximum(hi, [b[1] for b in bounds])
-        total += float(np.prod(hi - lo))
-    return total
 
 
 def _best_cut(points: np.ndarray, cuts: int):
@@ -179,7 +166,8 @@ def _best_cut(points: np.ndarray, cuts: int):
     for axis in range(3):
         x = points[:, axis]
         for c in np.linspace(x.min(), x.max(), cuts + 1)[1:-1]:
-            vol = _cut_volume(points, axis, c)
+            corners = _crossing_corners(points, axis, c)  # bound each part as its crossings would
+            vol = _volume(np.concatenate([points[x <= c], corners])) + _volume(np.concatenate([points[x >= c], corners]))
             if best is None or vol < best[0]:
                 best = (vol, axis, c)
     return best

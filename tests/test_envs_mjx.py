@@ -230,7 +230,8 @@ def test_host_policy_rollout_in_world_groups_equals_one_program(cube_env):
 
 def _toy_env(steps_per_task=0):
     """An MjxEnv with no physics to compile: an episode lasts `limit` steps, drawn at reset (1..12, plus
-    `steps_per_task` times the task index); x sums the first action component; success when an episode ends with x > 0. obs: (x, limit, task)."""
+    `steps_per_task` times the task index); x sums the first action component; success when an episode ends
+    with x > 0. obs: (x, limit, task)."""
     import flax.struct
     import jax
     import jax.numpy as jnp
@@ -328,7 +329,7 @@ def test_mjx_backend_rolls_out_the_cube_port(cube_env):
                          max_steps=3, chunk_steps=2, progress=False)
     assert backend.task_index.tolist() == [1, 3]
     agent = VGFM(VGFMConfig(hidden_dims=(16,)), cube_env.observation_size, 5)
-    params = jax.vmap(lambda k: agent.init(k, 1.0, 1).actor_params)(jax.random.split(jax.random.PRNGKey(0), 2))
+    params = jax.jit(jax.vmap(lambda k: agent.init(k, 1.0, 1).actor_params))(jax.random.split(jax.random.PRNGKey(0), 2))
     seeds = episode_seeds([0, 1], 2, eval_round=0)
     res = evaluate(backend, agent, params, [1, 2], jax.random.PRNGKey(0), seeds)
     assert set(res) == {1, 2}
