@@ -17,29 +17,43 @@ from envs.manipspace import prepare_model
 warnings.filterwarnings('ignore')
 
 
-def test_implicitfast_step_matches_c_mujoco_with_saturated_servos():
+def _servo_saturation_cases():
+    """The cube arm from an OGBench reset, per servo-saturation case (MJX model, C data after one
+    mj_step, MJX data before it)."""
     env = ogbench.make_env_and_datasets('cube-single-play-singletask-task2-v0', env_only=True)
     env.reset(seed=1)
     u = env.unwrapped
     model = prepare_model(u._model, 'jax')
+    mx = mjx.put_model(model, impl='jax')
+    # (0.2, 100): every servo and the gripper clamp; (0.0, 30): the arm servos do not; (0.0, 5) and
+    # (0.02, 5): the gripper's tendon actuator is unsaturated (its cross terms matter), wrists clamp in the last
+    for offset, grip in [(0.2, 100.0), (0.0, 30.0), (0.0, 5.0), (0.02, 5.0)]:
+        d = mujoco.MjData(model)
+        d.qpos[:], d.qvel[:], d.mocap_pos[:] = u._data.qpos, u._data.qvel, u._data.mocap_pos
+        d.ctrl[:] = np.r_[u._data.qpos[:6] + offset, grip]
+        dj = mjx.make_data(mx).replace(qpos=jnp.array(d.qpos), qvel=jnp.array(d.qvel),  # copies: d steps next
+                                       ctrl=jnp.array(d.ctrl), mocap_pos=jnp.array(d.mocap_pos))
+        mujoco.mj_step(model, d)
+        yield mx, d, dj
+
+
+def test_implicitfast_step_matches_c_mujoco_with_saturated_servos():
+    """envs.physics' implicitfast step drops a clamped actuator's damping, as C MuJoCo does: mj_step's result."""
     with jax.enable_x64(True):
-        mx = mjx.put_model(model, impl='jax')
         step = jax.jit(physics.step)
-        plain = jax.jit(mjx.step)
-        # (0.2, 100): every servo and the gripper clamp; (0.0, 30): the arm servos do not; (0.0, 5) and
-        # (0.02, 5): the gripper's tendon actuator is unsaturated (its cross terms matter), wrists clamp in the last
-        for offset, grip in [(0.2, 100.0), (0.0, 30.0), (0.0, 5.0), (0.02, 5.0)]:
-            d = mujoco.MjData(model)
-            d.qpos[:], d.qvel[:], d.mocap_pos[:] = u._data.qpos, u._data.qvel, u._data.mocap_pos
-            d.ctrl[:] = np.r_[u._data.qpos[:6] + offset, grip]
-            dj = mjx.make_data(mx).replace(qpos=jnp.asarray(d.qpos), qvel=jnp.asarray(d.qvel),
-                                           ctrl=jnp.asarray(d.ctrl), mocap_pos=jnp.asarray(d.mocap_pos))
-            ours, theirs = step(mx, dj), plain(mx, dj)
-            mujoco.mj_step(model, d)
+        for mx, d, dj in _servo_saturation_cases():
+            ours = step(mx, dj)
             np.testing.assert_allclose(np.asarray(ours.qvel), d.qvel, atol=1e-9)
             np.testing.assert_allclose(np.asarray(ours.qpos), d.qpos, atol=1e-11)
-            # MJX's own implicitfast keeps the clamped actuators' damping and misses by orders of magnitude more
-            assert np.abs(np.asarray(theirs.qvel) - d.qvel).max() > 1e-3
+
+
+@pytest.mark.slow  # a second step program to compile (about a minute on 2 CPU cores), only to show the need
+def test_mjx_own_implicitfast_misses_c_mujoco_with_saturated_servos():
+    """Why envs.physics has its own implicitfast step: MJX's keeps the clamped actuators' damping."""
+    with jax.enable_x64(True):
+        plain = jax.jit(mjx.step)
+        for mx, d, dj in _servo_saturation_cases():
+            assert np.abs(np.asarray(plain(mx, dj).qvel) - d.qvel).max() > 1e-3
 
 
 def test_sparse_elliptic_newton_hessian_equals_mjx_dense_one():
