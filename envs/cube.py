@@ -5,7 +5,6 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
-from mujoco import mjx
 
 from envs.interface import EnvState
 from envs.manipspace import XYZ_CENTER, XYZ_SCALE, ManipSpaceMjx
@@ -111,11 +110,7 @@ class CubeMjx(ManipSpaceMjx):
         site poses and contact forces MuJoCo leaves in mjData, cached success); pure, so it can be vmapped."""
         dtype = jnp.zeros(()).dtype
         extras = self.extras_from_arrays(a)
-        # Kinematics, not mjx.forward: the observation and the step's control read only what is copied here,
-        # and the physics recomputes the rest (mj_step starts with mj_forward), so no forward program needs
-        # compiling. Kinematics still normalises qpos's quaternions as forward does: the first step's contacts
-        # can tell a quaternion normalised once from one normalised twice (0.07 in a cube's next observation).
-        d = mjx.kinematics(self.step_model(extras), self.blank_data().replace(qpos=jnp.asarray(a['qpos'], dtype)))
+        d = self.new_data(jnp.asarray(a['qpos'], dtype), self.step_model(extras))
         d = d.replace(qvel=jnp.asarray(a['qvel'], dtype), ctrl=jnp.asarray(a['ctrl'], dtype),
                       act=jnp.asarray(a['act'], dtype), time=jnp.asarray(a['time'], dtype),
                       qacc_warmstart=jnp.asarray(a['qacc_warmstart'], dtype))
