@@ -11,7 +11,15 @@ import numpy as np
 import pytest
 
 os.environ.setdefault('MUJOCO_GL', 'egl')
-os.environ.setdefault('XLA_FLAGS', '--xla_force_host_platform_device_count=1')
+# The suite's time is mostly XLA compiling MJX programs that then run a few steps: LLVM's cheapest code
+# generation compiles them ~30% faster (README, Tests) and changes no float semantics (no fast-math either way).
+# Flags of your own in XLA_FLAGS come first and win; VGFM_TEST_XLA_OPTIMIZE=1 keeps XLA's usual optimisation.
+_TEST_XLA_FLAGS = ['--xla_force_host_platform_device_count=1']
+if os.environ.get('VGFM_TEST_XLA_OPTIMIZE') != '1':
+    _TEST_XLA_FLAGS += ['--xla_backend_optimization_level=0', '--xla_llvm_disable_expensive_passes=true']
+_OWN_XLA_FLAGS = os.environ.get('XLA_FLAGS', '').split()
+os.environ['XLA_FLAGS'] = ' '.join(_OWN_XLA_FLAGS + [f for f in _TEST_XLA_FLAGS
+                                                     if f.split('=')[0] not in {o.split('=')[0] for o in _OWN_XLA_FLAGS}])
 warnings.filterwarnings('ignore', module='gymnasium')
 
 # One XLA compilation cache for the whole test session, in a fresh directory (nothing carries over between
