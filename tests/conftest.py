@@ -12,7 +12,7 @@ import pytest
 
 os.environ.setdefault('MUJOCO_GL', 'egl')
 # The suite's time is mostly XLA compiling MJX programs that then run a few steps: LLVM's cheapest code
-# generation compiles them ~30% faster (README, Tests) and changes no float semantics (no fast-math either way).
+# generation compiles them ~30% faster (README, Tests); fast-math stays off either way.
 # Flags of your own in XLA_FLAGS come first and win; VGFM_TEST_XLA_OPTIMIZE=1 keeps XLA's usual optimisation.
 _TEST_XLA_FLAGS = ['--xla_force_host_platform_device_count=1']
 if os.environ.get('VGFM_TEST_XLA_OPTIMIZE') != '1':
