@@ -18,8 +18,8 @@ _TEST_XLA_FLAGS = ['--xla_force_host_platform_device_count=1']
 if os.environ.get('VGFM_TEST_XLA_OPTIMIZE') != '1':
     _TEST_XLA_FLAGS += ['--xla_backend_optimization_level=0', '--xla_llvm_disable_expensive_passes=true']
 _OWN_XLA_FLAGS = os.environ.get('XLA_FLAGS', '').split()
-os.environ['XLA_FLAGS'] = ' '.join(_OWN_XLA_FLAGS + [f for f in _TEST_XLA_FLAGS
-                                                     if f.split('=')[0] not in {o.split('=')[0] for o in _OWN_XLA_FLAGS}])
+_OWN_XLA_FLAG_NAMES = {f.split('=')[0] for f in _OWN_XLA_FLAGS}
+os.environ['XLA_FLAGS'] = ' '.join(_OWN_XLA_FLAGS + [f for f in _TEST_XLA_FLAGS if f.split('=')[0] not in _OWN_XLA_FLAG_NAMES])
 warnings.filterwarnings('ignore', module='gymnasium')
 
 # One XLA compilation cache for the whole test session, in a fresh directory (nothing carries over between
