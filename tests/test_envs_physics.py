@@ -66,20 +66,26 @@ def test_sparse_elliptic_newton_hessian_equals_mjx_dense_one():
     model = prepare_model(u._model, 'jax')
     with jax.enable_x64(True):
         mx = mjx.put_model(model, impl='jax')
-        qpos = u._data.qpos.copy()
-        qpos[u._model.jnt_qposadr[u._model.joint('object_joint_0').id] + 2] -= 0.001  # 1 mm into the table
-        d = mjx.make_data(mx).replace(qpos=jnp.asarray(qpos), mocap_pos=jnp.asarray(u._data.mocap_pos))
-        d = jax.jit(mjx.forward)(mx, d)  # the cube's contacts with the table are active
+        c = mujoco.MjData(model)
+        c.qpos[:], c.mocap_pos[:] = u._data.qpos, u._data.mocap_pos
+        c.qpos[u._model.jnt_qposadr[u._model.joint('object_joint_0').id] + 2] -= 0.001  # 1 mm into the table
+        mujoco.mj_forward(model, c)
+        assert c.ncon > 0  # the cube's contacts with the table are active
+        # C's forward laid out in MJX's constraint rows: no MJX forward program to compile (30 s on 2 cores)
+        d = mjx.put_data(model, c, impl='jax')
 
         def both(d, qacc):
             ctx = solver.Context.create(mx, d.replace(qacc=qacc))
             ctx = solver._update_constraint(mx, d, ctx)  # cone Hessians at this qacc
             return ctx.h, physics._mjx_update_gradient(mx, d, ctx).Mgrad, physics._update_gradient_elliptic(mx, d, ctx).Mgrad
 
+        # XLA's usual optimisation for this one program: the suite's cheap code generation (conftest) runs its
+        # dense 1242-row products ~400x slower, 4.4 s a call against 0.01 s, for ~2 s less compile
+        both = jax.jit(both, compiler_options={'xla_backend_optimization_level': 3})
         rng, cone_terms = np.random.default_rng(0), 0
         for _ in range(4):
             qacc = d.qacc_smooth + jnp.asarray(rng.normal(0, 20, mx.nv))
-            h, dense, sparse = jax.jit(both)(d, qacc)
+            h, dense, sparse = both(d, qacc)
             cone_terms += int((np.abs(np.asarray(h)).max(axis=(1, 2)) > 0).sum())
             np.testing.assert_allclose(np.asarray(sparse), np.asarray(dense), rtol=1e-9, atol=1e-9)
         assert cone_terms > 0  # some cones were in the middle zone, so the block terms were compared
