@@ -12,11 +12,13 @@ import pytest
 
 os.environ.setdefault('MUJOCO_GL', 'egl')
 # The suite's time is mostly XLA compiling MJX programs that then run a few steps: LLVM's cheapest code
-# generation compiles them ~30% faster (README, Tests); fast-math stays off either way.
+# generation and the older elemental emitter (no fusion emitters) compile them faster (README, Tests);
+# fast-math stays off either way.
 # Flags of your own in XLA_FLAGS come first and win; VGFM_TEST_XLA_OPTIMIZE=1 keeps XLA's usual optimisation.
 _TEST_XLA_FLAGS = ['--xla_force_host_platform_device_count=1']
 if os.environ.get('VGFM_TEST_XLA_OPTIMIZE') != '1':
-    _TEST_XLA_FLAGS += ['--xla_backend_optimization_level=0', '--xla_llvm_disable_expensive_passes=true']
+    _TEST_XLA_FLAGS += ['--xla_backend_optimization_level=0', '--xla_llvm_disable_expensive_passes=true',
+                        '--xla_cpu_use_fusion_emitters=false']
 _OWN_XLA_FLAGS = os.environ.get('XLA_FLAGS', '').split()
 _OWN_XLA_FLAG_NAMES = {f.split('=')[0] for f in _OWN_XLA_FLAGS}
 os.environ['XLA_FLAGS'] = ' '.join(_OWN_XLA_FLAGS + [f for f in _TEST_XLA_FLAGS if f.split('=')[0] not in _OWN_XLA_FLAG_NAMES])
