@@ -187,14 +187,14 @@ def test_plan_oracle_solves_cube_single_in_mjx_and_in_ogbench():
     mjx_backend = MJXBackend(ids, 1, progress=False)
     goals = mjx_backend.env.task_goal_xyzs[mjx_backend.task_index]
     lengths = {}
-    for backend in (CPUBackend(ids, 1, workers=1), mjx_backend):
+    for kind, backend in (('cpu', CPUBackend(ids, 1, workers=1)), ('mjx', mjx_backend)):  # MJX's name has its impl
         try:
             res = backend.run(CubeOraclePolicy(mjx_backend.env.reference, goals, 1, noise=0.0),
                               seeds, jax.random.PRNGKey(0))
         finally:
             backend.close()
         assert res['success'].tolist() == [[1.0]], backend.name
-        lengths[backend.name] = int(res['length'][0, 0])
+        lengths[kind] = int(res['length'][0, 0])
     assert 30 < lengths['cpu'] < 120 and abs(lengths['mjx'] - lengths['cpu']) <= 10, lengths
 
 
