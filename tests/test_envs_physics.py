@@ -79,8 +79,8 @@ def test_sparse_elliptic_newton_hessian_equals_mjx_dense_one():
             ctx = solver._update_constraint(mx, d, ctx)  # cone Hessians at this qacc
             return ctx.h, physics._mjx_update_gradient(mx, d, ctx).Mgrad, physics._update_gradient_elliptic(mx, d, ctx).Mgrad
 
-        # XLA's usual optimisation for this one program: the suite's cheap code generation (conftest) runs its
-        # dense 1242-row products ~400x slower, 4.4 s a call against 0.01 s, for ~2 s less compile
+        # XLA's usual optimisation for this one program: under the suite's cheap code generation (conftest) its
+        # dense 1242-row products ran 4.4 s a call against 0.01 s, which outweighs the ~3 s of compile that saves
         both = jax.jit(both, compiler_options={'xla_backend_optimization_level': 3})
         rng, cone_terms = np.random.default_rng(0), 0
         for _ in range(4):
