@@ -228,7 +228,7 @@ def test_kinematics_has_barriers_between_tree_levels_and_mjx_values():
         out = kin(jnp.asarray(qpos))
         try:
             scan.body_tree = physics._mjx_body_tree
-            # XLA's usual optimisation level (3), not the suite's 0 (tests/conftest.py; its other flag stays): compiled
+            # XLA's usual optimisation level (3), not the suite's 0 (tests/conftest.py; its other flags stay): compiled
             # at level 0, MJX's fused kinematics of 4 worlds ran 229 s on this CPU, against 0.2 s
             fused = jax.jit(jax.vmap(lambda q: mjx.kinematics(mx, d0.replace(qpos=q))),
                             compiler_options={'xla_backend_optimization_level': 3})(jnp.asarray(qpos))
