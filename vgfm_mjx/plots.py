@@ -5,6 +5,7 @@ from __future__ import annotations
 import matplotlib
 
 matplotlib.use('Agg')
+import matplotlib.ticker  # noqa: E402
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
@@ -54,14 +55,15 @@ def plot_learning_curves(train_rows, eval_rows, path: str, title: str) -> None:
     plt.close(fig)
 
 
-def plot_success_vs_flow_steps(rows, path: str, title: str) -> None:
-    """rows: one per member and T with 'flow_steps' and 'success' (already averaged over checkpoints)."""
+def success_vs_flow_steps_figure(rows, title: str):
+    """The figure of plot_success_vs_flow_steps: T on a log axis labelled with the evaluated T values only."""
     fig, ax = plt.subplots(figsize=(4.8, 3.6))
     for g, (xs, mean, std) in _mean_std_by_group(rows, 'flow_steps', 'success').items():
         ax.errorbar(xs, mean, yerr=std, marker='o', capsize=3, label=_group_label(*g))
     ax.set_xscale('log')
     ts = sorted({r['flow_steps'] for r in rows})
     ax.set_xticks(ts, [str(t) for t in ts])
+    ax.xaxis.set_minor_locator(matplotlib.ticker.NullLocator())  # else the log axis adds labels like 3x10^0
     ax.set_xlabel('Euler steps T at inference')
     ax.set_ylabel('success rate')
     ax.set_ylim(-0.02, 1.02)
@@ -69,5 +71,11 @@ def plot_success_vs_flow_steps(rows, path: str, title: str) -> None:
     ax.legend(fontsize=8)
     ax.set_title(title, fontsize=10)
     fig.tight_layout()
+    return fig
+
+
+def plot_success_vs_flow_steps(rows, path: str, title: str) -> None:
+    """rows: one per member and T with 'flow_steps' and 'success' (already averaged over checkpoints)."""
+    fig = success_vs_flow_steps_figure(rows, title)
     fig.savefig(path, dpi=120)
     plt.close(fig)
