@@ -28,8 +28,11 @@ def _mean_std_by_group(rows, x_key, y_key):
     return out
 
 
-def _band(ax, xs, mean, std, label, marker=None):
-    ax.plot(xs, mean, label=label, marker=marker)
+_LINESTYLES = ('-', '--', ':', '-.')  # groups whose curves coincide (paired seeds early on) stay visible
+
+
+def _band(ax, xs, mean, std, label, marker=None, linestyle='-'):
+    ax.plot(xs, mean, label=label, marker=marker, linestyle=linestyle)
     ax.fill_between(xs, mean - std, mean + std, alpha=0.2)
 
 
@@ -39,8 +42,9 @@ def plot_learning_curves(train_rows, eval_rows, path: str, title: str) -> None:
               ('actor/fm_loss', train_rows, 'flow-matching loss'), ('actor/q', train_rows, 'Q(s, â)')]
     fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.4))
     for ax, (key, rows, label) in zip(axes, panels):
-        for g, (xs, mean, std) in _mean_std_by_group(rows, 'step', key).items():
-            _band(ax, xs, mean, std, _group_label(*g), marker='o' if key == 'success' else None)
+        for i, (g, (xs, mean, std)) in enumerate(_mean_std_by_group(rows, 'step', key).items()):
+            _band(ax, xs, mean, std, _group_label(*g), marker='o' if key == 'success' else None,
+                  linestyle=_LINESTYLES[i % len(_LINESTYLES)])
         ax.set_xlabel('gradient steps')
         ax.set_ylabel(label)
         if key == 'success':
