@@ -12,7 +12,7 @@ import pytest
 
 os.environ.setdefault('MUJOCO_GL', 'egl')
 # The suite's time is mostly XLA compiling MJX programs that then run a few steps: LLVM's cheapest code
-# generation and the older elemental emitter (no fusion emitters) compile them faster (README, Tests);
+# generation and the older elemental emitter (no fusion emitters) compile them faster (docs/testing.md);
 # fast-math stays off either way.
 # Flags of your own in XLA_FLAGS come first and win; VGFM_TEST_XLA_OPTIMIZE=1 keeps XLA's usual optimisation.
 _TEST_XLA_FLAGS = ['--xla_force_host_platform_device_count=1']
