@@ -16,6 +16,10 @@ from envs.manipspace import prepare_model
 
 warnings.filterwarnings('ignore')
 
+# XLA's usual optimisation level for the few programs below whose run time, compiled at the suite's level 0
+# (tests/conftest.py), outweighs the compile time it saves; the suite's other flags stay
+FULL_OPTIMISATION = {'xla_backend_optimization_level': 3}
+
 
 def _servo_saturation_cases():
     """The cube arm from an OGBench reset, per servo-saturation case (MJX model, C data after one
@@ -81,7 +85,7 @@ def test_sparse_elliptic_newton_hessian_equals_mjx_dense_one():
 
         # XLA's usual optimisation for this one program: under the suite's cheap code generation (conftest) its
         # dense 1242-row products ran 4.4 s a call against 0.01 s, which outweighs the ~3 s of compile that saves
-        both = jax.jit(both, compiler_options={'xla_backend_optimization_level': 3})
+        both = jax.jit(both, compiler_options=FULL_OPTIMISATION)
         rng, cone_terms = np.random.default_rng(0), 0
         for _ in range(4):
             qacc = d.qacc_smooth + jnp.asarray(rng.normal(0, 20, mx.nv))
@@ -231,7 +235,7 @@ def test_kinematics_has_barriers_between_tree_levels_and_mjx_values():
             # XLA's usual optimisation level (3), not the suite's 0 (tests/conftest.py; its other flags stay): compiled
             # at level 0, MJX's fused kinematics of 4 worlds ran 229 s on this CPU, against 0.2 s
             fused = jax.jit(jax.vmap(lambda q: mjx.kinematics(mx, d0.replace(qpos=q))),
-                            compiler_options={'xla_backend_optimization_level': 3})(jnp.asarray(qpos))
+                            compiler_options=FULL_OPTIMISATION)(jnp.asarray(qpos))
         finally:
             scan.body_tree = physics._body_tree_with_barriers
         for name in ('xpos', 'xquat', 'xmat', 'geom_xpos', 'geom_xmat', 'site_xpos', 'site_xmat'):
