@@ -83,8 +83,8 @@ def test_sparse_elliptic_newton_hessian_equals_mjx_dense_one():
             ctx = solver._update_constraint(mx, d, ctx)  # cone Hessians at this qacc
             return ctx.h, physics._mjx_update_gradient(mx, d, ctx).Mgrad, physics._update_gradient_elliptic(mx, d, ctx).Mgrad
 
-        # XLA's usual optimisation for this one program: under the suite's cheap code generation (conftest) its
-        # dense 1242-row products ran 4.4 s a call against 0.01 s, which outweighs the ~3 s of compile that saves
+        # at the suite's level 0 its dense 1242-row products ran 4.4 s a call against 0.01 s, which outweighs the
+        # ~3 s of compile that level saves
         both = jax.jit(both, compiler_options=FULL_OPTIMISATION)
         rng, cone_terms = np.random.default_rng(0), 0
         for _ in range(4):
@@ -232,8 +232,7 @@ def test_kinematics_has_barriers_between_tree_levels_and_mjx_values():
         out = kin(jnp.asarray(qpos))
         try:
             scan.body_tree = physics._mjx_body_tree
-            # XLA's usual optimisation level (3), not the suite's 0 (tests/conftest.py; its other flags stay): compiled
-            # at level 0, MJX's fused kinematics of 4 worlds ran 229 s on this CPU, against 0.2 s
+            # at the suite's level 0, MJX's fused kinematics of 4 worlds ran 229 s on this CPU, against 0.2 s
             fused = jax.jit(jax.vmap(lambda q: mjx.kinematics(mx, d0.replace(qpos=q))),
                             compiler_options=FULL_OPTIMISATION)(jnp.asarray(qpos))
         finally:
