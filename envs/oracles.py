@@ -7,11 +7,16 @@ identical observation -> action path: a policy for `CPUBackend.run` and `MJXBack
 
 For a task with several cubes the oracle moves one cube at a time: among the cubes not yet within
 OGBench's 4 cm of their goals, the one with the lowest goal (so stacks are built bottom up), then the
-lowest index. The oracle draws its keyframe jitter and plan noise from NumPy's global generator, as in
-OGBench's data collection; `seed` seeds it.
+lowest index. OGBench's oracles draw their keyframe jitter and plan noise from NumPy's global generator, as in
+its data collection. Here every episode has its own stream, swapped into that generator around each of its
+plans, so an episode's noise depends on its seeds alone: not on how many episodes run beside it, on the order
+the backend steps them, or on what the env draws from the same generator. Given the same episode seeds, OGBench's
+env and the port get the same noise.
 """
 
 from __future__ import annotations
+
+import contextlib
 
 import numpy as np
 
@@ -45,17 +50,23 @@ class CubeOraclePolicy:
     per_episode_state = True  # a backend must give every episode its own row from the reset on (no slot reuse)
 
     def __init__(self, ref_env, goals: np.ndarray, episodes: int, noise: float = NOISE,
-                 noise_smoothing: float = NOISE_SMOOTHING, seed: int = 0):
+                 noise_smoothing: float = NOISE_SMOOTHING, seed: int = 0, episode_seeds=None):
         """ref_env: an OGBench cube env (its action normalisation, arm bounds and control step);
-        goals: (M, num_cubes, 3) goal positions of each member's task."""
+        goals: (M, num_cubes, 3) goal positions of each member's task. Episode (m, e) draws its oracle noise from
+        a stream seeded by (seed, episode_seeds[m, e]); without episode_seeds, by (seed, m * episodes + e)."""
         from ogbench.manipspace.oracles.plan.cube_plan import CubePlanOracle
 
         self.goals = np.asarray(goals, np.float64)
         self.num_cubes = self.goals.shape[1]
         self.dt = float(ref_env.unwrapped._control_timestep)
         self.episodes = episodes
-        np.random.seed(seed)
         n = self.goals.shape[0] * episodes
+        ids = np.arange(n) if episode_seeds is None else np.asarray(episode_seeds).reshape(-1)
+        if ids.shape != (n,) or (ids < 0).any():
+            raise ValueError(f'episode_seeds must be {self.goals.shape[0]} x {episodes} non-negative integers, '
+                             f'got shape {np.shape(episode_seeds)}')
+        self.noise_states = [np.random.RandomState(np.random.MT19937(np.random.SeedSequence([seed, int(i)]))).get_state()
+                             for i in ids]
         self.oracles = [CubePlanOracle(env=ref_env, noise=noise, noise_smoothing=noise_smoothing) for _ in range(n)]
         self.started = np.zeros(n, bool)
         self.step = 0
@@ -75,6 +86,17 @@ class CubeOraclePolicy:
                              'privileged/target_block_yaw': np.zeros(1)})  # cubes are 4-fold symmetric
         oracle.reset(ob, info)
 
+    @contextlib.contextmanager
+    def episode_noise(self, i: int):
+        """NumPy's global generator holds episode i's noise stream inside the block; outside it, what it held."""
+        outside = np.random.get_state()
+        np.random.set_state(self.noise_states[i])
+        try:
+            yield
+        finally:
+            self.noise_states[i] = np.random.get_state()
+            np.random.set_state(outside)
+
     def _replan(self, i: int, ob: np.ndarray, info: dict) -> None:
         """Start episode i's next plan (at its reset and whenever its plan has ended)."""
         self._plan(self.oracles[i], ob, info, self.goals[i // self.episodes])
@@ -87,7 +109,8 @@ class CubeOraclePolicy:
         for i, ob in enumerate(flat):
             info = cube_info_from_obs(ob, self.num_cubes, self.step * self.dt)
             if not self.started[i] or self.oracles[i].done:
-                self._replan(i, ob, info)
+                with self.episode_noise(i):  # OGBench's oracles draw only when they plan
+                    self._replan(i, ob, info)
                 self.started[i] = True
             actions[i] = self.oracles[i].select_action(ob, info)
         self.step += 1
@@ -146,13 +169,13 @@ class SceneOraclePolicy(CubeOraclePolicy):
     Each plan is an OGBench oracle's unchanged keyframes, times, noise and random final effector pose."""
 
     def __init__(self, ref_env, goals: dict, episodes: int, noise: float = NOISE,
-                 noise_smoothing: float = NOISE_SMOOTHING, seed: int = 0):
+                 noise_smoothing: float = NOISE_SMOOTHING, seed: int = 0, episode_seeds=None):
         """goals: per member, 'xyzs' (M, 1, 3), 'buttons' (M, 2), 'drawer' (M,), 'window' (M,)."""
         from ogbench.manipspace.oracles.plan.button_plan import ButtonPlanOracle
         from ogbench.manipspace.oracles.plan.drawer_plan import DrawerPlanOracle
         from ogbench.manipspace.oracles.plan.window_plan import WindowPlanOracle
 
-        super().__init__(ref_env, goals['xyzs'], episodes, noise, noise_smoothing, seed)
+        super().__init__(ref_env, goals['xyzs'], episodes, noise, noise_smoothing, seed, episode_seeds)
         self.scene_goals = {k: np.asarray(v) for k, v in goals.items()}
         self.objects = SceneObjects(ref_env)
         kw = {'env': ref_env, 'noise': noise, 'noise_smoothing': noise_smoothing}

@@ -262,8 +262,10 @@ def closed_loop_success(env_id: str, episodes: int, seed: int, workers: int | No
     if not tasks or not set(tasks) <= set(all_tasks):
         raise ValueError(f'tasks must be numbers 1..{registry.NUM_TASKS}, got {tasks}')
     env_ids = [base.replace('-singletask-', f'-singletask-task{t}-') for t in tasks]
-    # reset seeds by task number: a task starts from the same states whichever tasks run beside it (the oracle
-    # noise streams still depend on the set)
+    # reset seeds by task number: a task starts from the same states whichever tasks run beside it. They seed the
+    # oracle's per-episode noise streams too (envs.oracles), so both sides' episode e of a task starts from the
+    # same state with the same plan noise, whatever --cpu-envs chunks OGBench's side (before session 30 the
+    # noise was seeded per chunk and per side)
     seeds = episode_seeds([t - 1 for t in tasks], episodes, eval_round=seed)
     t_start = time.perf_counter()
 
@@ -302,7 +304,7 @@ def closed_loop_success(env_id: str, episodes: int, seed: int, workers: int | No
                     built_for = (m, e1 - e0)
                 t1 = time.perf_counter()
                 policy = oracle(env.reference, jax.tree.map(lambda g, m=m: g[m:m + 1], goals), e1 - e0, noise=noise,
-                                seed=seed + 1000 * (c + 1))
+                                seed=seed, episode_seeds=seeds[m:m + 1, e0:e1])
                 res = backend.run(policy, seeds[m:m + 1, e0:e1], jax.random.PRNGKey(seed))
                 phase(f'OGBench chunk {c + 1}/{len(chunks)} (task {tasks[m]}, episodes {e0}-{e1 - 1}'
                       f'{", edited" if edits else ""}): {t1 - t0:.1f} s to build envs, {time.perf_counter() - t1:.1f} s to run')
@@ -326,13 +328,13 @@ def closed_loop_success(env_id: str, episodes: int, seed: int, workers: int | No
             results[side] = run_cpu(noise, tuple(cpu_model_edits))
         else:
             side = 'mjx'
-            policy = oracle(env.reference, goals, episodes, noise=noise, seed=seed + 1)
+            policy = oracle(env.reference, goals, episodes, noise=noise, seed=seed, episode_seeds=seeds)
             results[side] = mjx_backend.run(policy, seeds, jax.random.PRNGKey(seed))
         times[side] = round(time.perf_counter() - t0, 1)
         phase(f'{side} side done, noise {noise}: {times[side]} s')
         res = {'policy': f'OGBench {name} from observations, noise {noise}', 'sides': ['cpu', side],
                'episodes_per_task': episodes, 'tasks': _success_rows(env_ids, results, episodes, side),
-               'seconds': times, 'cpu_envs_at_once': cpu_envs}
+               'seconds': times, 'cpu_envs_at_once': cpu_envs, 'oracle_noise_streams': 'per episode (envs.oracles)'}
         res.update({'cpu_model_edits': list(cpu_model_edits)} if cpu_model_edits else
                    {'mjx_impl': impl, 'mjx_precision': precision})
         if impl == 'warp' and not cpu_model_edits:  # how full Warp's contact buffer got (its size: warp_buffers)
