@@ -263,9 +263,10 @@ def closed_loop_success(env_id: str, episodes: int, seed: int, workers: int | No
         raise ValueError(f'tasks must be numbers 1..{registry.NUM_TASKS}, got {tasks}')
     env_ids = [base.replace('-singletask-', f'-singletask-task{t}-') for t in tasks]
     # reset seeds by task number: a task starts from the same states whichever tasks run beside it. They seed the
-    # oracle's per-episode noise streams too (envs.oracles), so both sides' episode e of a task starts from the
-    # same state with the same plan noise, whatever --cpu-envs chunks OGBench's side (before session 30 the
-    # noise was seeded per chunk and per side)
+    # oracle's per-episode noise streams too (envs.oracles), so episode e of a task gets the same plan noise on
+    # both sides, whatever --cpu-envs chunks OGBench's side (before session 30 the noise was seeded per chunk and
+    # per side). Its start states are the same only for OGBench against itself (--cpu-model-edits): the MJX side
+    # draws its own from the same distribution (PRNGKey(seed))
     seeds = episode_seeds([t - 1 for t in tasks], episodes, eval_round=seed)
     t_start = time.perf_counter()
 
