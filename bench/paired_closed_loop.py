@@ -106,7 +106,7 @@ def main(argv=None) -> int:
     warnings.filterwarnings('ignore')
     import jax
 
-    from envs import registry
+    from envs import model_edits, registry
     from vgfm_mjx.evaluation import episode_seeds
 
     task = registry.task_number(args.env_id)
@@ -151,7 +151,8 @@ def main(argv=None) -> int:
         'long_steps': LONG, 'max_start_cube_err': max(r['start_cube_err'] for r in rows),
         'seconds': {'cpu': round(t_cpu, 1), 'mjx': round(t_mjx, 1)}}
     out = {'env_id': args.env_id, 'impl': args.impl, 'seed': args.seed, 'noise': args.noise,
-           'device': str(jax.devices()[0].device_kind), 'summary': summary, 'episodes': rows}
+           'device': str(jax.devices()[0].device_kind), 'mjx_model_edits': model_edits.recorded(args.impl),
+           'summary': summary, 'episodes': rows}
     print(f"{'start seed':>11} {'cpu':>9} {'mjx':>9} {'apart 1mm':>9} {'1cm':>5}")
     for r in rows:
         if r['cpu_length'] >= LONG or r['mjx_length'] >= LONG or r['cpu_success'] != r['mjx_success']:
