@@ -146,7 +146,7 @@ def main(argv=None) -> int:
         'episodes': len(rows), 'cpu_success': float(cs.mean()), 'mjx_success': float(ms.mean()),
         'success_only_cpu': int((cs & ~ms).sum()), 'success_only_mjx': int((ms & ~cs).sum()),
         'success_mcnemar_p': mcnemar_p(int((cs & ~ms).sum()), int((ms & ~cs).sum())),
-        f'long_only_cpu': int((cl & ~ml).sum()), 'long_only_mjx': int((ml & ~cl).sum()), 'long_both': int((cl & ml).sum()),
+        'long_only_cpu': int((cl & ~ml).sum()), 'long_only_mjx': int((ml & ~cl).sum()), 'long_both': int((cl & ml).sum()),
         'long_mcnemar_p': mcnemar_p(int((cl & ~ml).sum()), int((ml & ~cl).sum())),
         'long_steps': LONG, 'max_start_cube_err': max(r['start_cube_err'] for r in rows),
         'seconds': {'cpu': round(t_cpu, 1), 'mjx': round(t_mjx, 1)}}
