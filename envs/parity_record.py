@@ -109,7 +109,7 @@ def pool(records) -> list[Pooled]:
         if key not in best or r['episodes'] > best[key]['episodes']:
             best[key] = r
     pooled: dict[tuple, Pooled] = {}
-    for (env_id, impl, edits, policy, seed), r in sorted(best.items(), key=lambda kv: str(kv[0])):
+    for (env_id, impl, edits, policy, seed), r in sorted(best.items(), key=lambda kv: (str(kv[0][:4]), kv[0][4])):
         p = pooled.setdefault((env_id, impl, edits, policy), Pooled(env_id, impl, edits, policy))
         p.seeds.append(seed)
         p.episodes += r['episodes']
