@@ -24,6 +24,7 @@ import warnings
 import numpy as np
 
 LONG = 100  # control steps: cube-single's episodes are ~64 steps when the first grasp holds, 150+ when it misses
+CUBE = slice(19, 22)  # cube 0's position in the observation (envs.parity.observation_blocks: 'cube0_pos')
 
 
 def mcnemar_p(b: int, c: int) -> float:
@@ -42,16 +43,16 @@ def first_step_over(a: np.ndarray, b: np.ndarray, tol: float) -> int | None:
     return int(over[0]) if over.size else None
 
 
-def run_ogbench(ref, goals, start_seed: int, noise: float, seed: int, max_steps: int):
-    """One OGBench episode from reset(seed=start_seed) with the oracle's noise stream of that episode."""
+def run_ogbench(ref, ob, goals, start_seed: int, noise: float, seed: int, max_steps: int):
+    """One OGBench episode from ref just reset with start_seed (its observation ob), with the oracle's noise
+    stream of that episode."""
     from envs.oracles import CubeOraclePolicy
 
-    ob, _ = ref.reset(seed=start_seed)
     policy = CubeOraclePolicy(ref, goals, 1, noise=noise, seed=seed, episode_seeds=[[start_seed]])
-    cubes, success, t = [ob[19:22].copy()], False, 0
+    cubes, success, t = [ob[CUBE].copy()], False, 0
     for t in range(1, max_steps + 1):
         ob, _, terminated, truncated, info = ref.step(policy(ob.astype(np.float32)[None, None])[0, 0])
-        cubes.append(ob[19:22].copy())
+        cubes.append(ob[CUBE].copy())
         success = bool(info['success'])
         if terminated or truncated:
             break
@@ -72,7 +73,7 @@ def run_port(port, starts: dict, goals, start_seeds, noise: float, seed: int, ma
     groups = [jax.tree.map(lambda x, g=g: x[g:g + batch], states) for g in range(0, n, batch)]
     obs = np.array(states.obs)  # a writable copy
     start_obs = obs.copy()
-    cubes = [[o[19:22].copy()] for o in obs]
+    cubes = [[o[CUBE].copy()] for o in obs]
     running, success, length = np.ones(n, bool), np.zeros(n, bool), np.zeros(n, int)
     for t in range(1, max_steps + 1):
         actions = np.asarray(policy(obs.astype(np.float32)[None]))[0]
@@ -85,7 +86,7 @@ def run_port(port, starts: dict, goals, start_seeds, noise: float, seed: int, ma
             for j, i in enumerate(idx):
                 if running[i]:
                     obs[i] = o[j]
-                    cubes[i].append(o[j, 19:22].copy())
+                    cubes[i].append(o[j, CUBE].copy())
                     success[i], length[i] = bool(s[j]), t
                     running[i] = not (d[j] or t == max_steps)
         if not running.any():
@@ -122,9 +123,9 @@ def main(argv=None) -> int:
         t0 = time.perf_counter()
         cpu, arrays = [], []
         for s in seeds:
-            ref.reset(seed=int(s))
+            ob, _ = ref.reset(seed=int(s))
             arrays.append(port.reference_arrays(ref))  # the start state, before the episode moves it
-            cpu.append(run_ogbench(ref, goals, int(s), args.noise, args.seed, max_steps))
+            cpu.append(run_ogbench(ref, ob, goals, int(s), args.noise, args.seed, max_steps))
         t_cpu = time.perf_counter() - t0
         starts = {k: np.stack([a[k] for a in arrays]) for k in arrays[0]}
         t0 = time.perf_counter()
@@ -137,17 +138,18 @@ def main(argv=None) -> int:
         c_success, c_length, c_cubes = cpu[e]
         rows.append({'start_seed': int(s), 'cpu_success': c_success, 'cpu_length': c_length,
                      'mjx_success': bool(m_success[e]), 'mjx_length': int(m_length[e]),
-                     'start_cube_err': float(np.abs(start_obs[e, 19:22] - c_cubes[0]).max()),
+                     'start_cube_err': float(np.abs(start_obs[e, CUBE] - c_cubes[0]).max()),
                      'cube_apart_1mm_step': first_step_over(c_cubes, m_cubes[e], 1e-3),
                      'cube_apart_1cm_step': first_step_over(c_cubes, m_cubes[e], 1e-2)})
     cs, ms = np.array([r['cpu_success'] for r in rows]), np.array([r['mjx_success'] for r in rows])
     cl, ml = (np.array([r[k] for r in rows]) >= LONG for k in ('cpu_length', 'mjx_length'))
+    only = {k: (int((c & ~m).sum()), int((m & ~c).sum())) for k, c, m in (('success', cs, ms), ('long', cl, ml))}
     summary = {
         'episodes': len(rows), 'cpu_success': float(cs.mean()), 'mjx_success': float(ms.mean()),
-        'success_only_cpu': int((cs & ~ms).sum()), 'success_only_mjx': int((ms & ~cs).sum()),
-        'success_mcnemar_p': mcnemar_p(int((cs & ~ms).sum()), int((ms & ~cs).sum())),
-        'long_only_cpu': int((cl & ~ml).sum()), 'long_only_mjx': int((ml & ~cl).sum()), 'long_both': int((cl & ml).sum()),
-        'long_mcnemar_p': mcnemar_p(int((cl & ~ml).sum()), int((ml & ~cl).sum())),
+        'success_only_cpu': only['success'][0], 'success_only_mjx': only['success'][1],
+        'success_mcnemar_p': mcnemar_p(*only['success']),
+        'long_only_cpu': only['long'][0], 'long_only_mjx': only['long'][1], 'long_both': int((cl & ml).sum()),
+        'long_mcnemar_p': mcnemar_p(*only['long']),
         'long_steps': LONG, 'max_start_cube_err': max(r['start_cube_err'] for r in rows),
         'seconds': {'cpu': round(t_cpu, 1), 'mjx': round(t_mjx, 1)}}
     out = {'env_id': args.env_id, 'impl': args.impl, 'seed': args.seed, 'noise': args.noise,
