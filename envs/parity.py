@@ -273,7 +273,7 @@ def closed_loop_success(env_id: str, episodes: int, seed: int, workers: int | No
     def phase(msg):  # where a run's time goes, on stderr as it goes: a run cut off by a time limit still tells
         print(f'[closed loop {time.perf_counter() - t_start:7.1f} s] {msg}', file=sys.stderr, flush=True)
 
-    mjx_backend = MJXBackend(env_ids, episodes, impl=impl, precision=precision, progress=False, world_batch=world_batch,
+    mjx_backend = MJXBackend(env_ids, episodes, impl=impl, precision=precision, world_batch=world_batch,
                              min_world_batch=min_world_batch, **(warp_buffers or {}))
     phase(f'MJX backend built ({impl}, {len(env_ids)} tasks x {episodes} episodes)')
     env = mjx_backend.env

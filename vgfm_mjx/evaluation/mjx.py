@@ -185,29 +185,35 @@ class MJXBackend:
                     peak = max(peak, self.env.contacts_in_buffer(c[0].data) / len(s))
                 return [np.asarray(c[1]).reshape(-1) & (s >= 0) for c, s in zip(carries, slots)]
 
-            for t in range(self.max_episode_steps):
-                running = read_back()
-                self.env.check_buffers(overflow, largest)  # at once: a long rollout with dropped contacts is lost anyway
-                alive = int(sum(r.sum() for r in running))
-                if alive == 0:
-                    break
-                new_size = size
-                if -(-alive // size) == 1:
-                    while new_size // 2 >= max(alive, smallest):
-                        new_size //= 2
-                if new_size != size or -(-alive // size) < sum(bool(r.any()) for r in running):
-                    episodes = np.concatenate([s[r] for s, r in zip(slots, running)])
-                    template = start_groups(episodes, new_size)[0] if new_size != size else carries
-                    carries, slots = repack_worlds(carries, np.concatenate(running), new_size, template), \
-                        np.concatenate([episodes, np.full(-len(episodes) % new_size, -1)]).reshape(-1, new_size)
-                    size = new_size
-                    running = [np.asarray(c[1]).reshape(-1) for c in carries]
-                key, step_key = jax.random.split(key)
-                actions = np.asarray(policy(obs.reshape(M, E, -1), step_key)).reshape(n, -1)
-                for c, (carry, s) in enumerate(zip(carries, slots)):
-                    if running[c].any():
-                        acts = actions[np.where(s >= 0, s, 0)].reshape(1, size, 1, -1)
-                        carries[c] = advance(carry, jnp.asarray(acts), jnp.int32(t))
+            # in control steps, not episodes: most episodes of a scripted policy end late, so finished episodes
+            # make a poor ETA; the step ETA is an upper bound (groups shrink and the loop stops once all end)
+            with tqdm(total=self.max_episode_steps, unit='step', desc=f'{self.name} host-policy rollout ({M} x {E})',
+                       disable=not self.progress, file=sys.stderr, leave=False, mininterval=2.0) as bar:
+                for t in range(self.max_episode_steps):
+                    running = read_back()
+                    self.env.check_buffers(overflow, largest)  # at once: a long rollout with dropped contacts is lost anyway
+                    alive = int(sum(r.sum() for r in running))
+                    bar.set_postfix_str(f'{alive}/{n} episodes running, {len(carries)} x {size} worlds', refresh=False)
+                    bar.update(t - bar.n)
+                    if alive == 0:
+                        break
+                    new_size = size
+                    if -(-alive // size) == 1:
+                        while new_size // 2 >= max(alive, smallest):
+                            new_size //= 2
+                    if new_size != size or -(-alive // size) < sum(bool(r.any()) for r in running):
+                        episodes = np.concatenate([s[r] for s, r in zip(slots, running)])
+                        template = start_groups(episodes, new_size)[0] if new_size != size else carries
+                        carries, slots = repack_worlds(carries, np.concatenate(running), new_size, template), \
+                            np.concatenate([episodes, np.full(-len(episodes) % new_size, -1)]).reshape(-1, new_size)
+                        size = new_size
+                        running = [np.asarray(c[1]).reshape(-1) for c in carries]
+                    key, step_key = jax.random.split(key)
+                    actions = np.asarray(policy(obs.reshape(M, E, -1), step_key)).reshape(n, -1)
+                    for c, (carry, s) in enumerate(zip(carries, slots)):
+                        if running[c].any():
+                            acts = actions[np.where(s >= 0, s, 0)].reshape(1, size, 1, -1)
+                            carries[c] = advance(carry, jnp.asarray(acts), jnp.int32(t))
             read_back()
             self.env.check_buffers(overflow, largest)
             self.last_contacts_per_world_peak = peak
