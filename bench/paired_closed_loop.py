@@ -6,10 +6,11 @@
 episode starts from OGBench's reset state (seeds as envs.parity's, `episode_seeds`), copied into the port
 (`state_from_arrays`), and both sides' plan oracles draw the same per-episode noise (envs.oracles), so an episode
 that one side solves quickly and the other retries or fails points at the physics. Per episode: success, length,
-and the first control step at which the cube positions of the two sides differ by more than 1 mm and 1 cm.
-Summary: the discordant pairs (success; long episodes, where the first grasp missed) and McNemar's exact
-two-sided p for them. Both sides' oracles read float32 observations, as they do in envs.parity. CPU, float64
-(impl='jax') or float32 (impl='warp').
+and the first control step at which some cube's positions on the two sides differ by more than 1 mm and 1 cm.
+Summary: the episodes of equal length, the discordant pairs (success; for cube-single also long episodes, where
+the first grasp missed: `--long-steps`) and McNemar's exact two-sided p for them. Both sides' oracles read
+float32 observations, as they do in envs.parity. cube-single and cube-double; CPU, float64 (impl='jax') or
+float32 (impl='warp').
 """
 
 from __future__ import annotations
@@ -23,8 +24,16 @@ import warnings
 
 import numpy as np
 
-LONG = 100  # control steps: cube-single's episodes are ~64 steps when the first grasp holds, 150+ when it misses
-CUBE = slice(19, 22)  # cube 0's position in the observation (envs.parity.observation_blocks: 'cube0_pos')
+LONG_CUBE_SINGLE = 100  # control steps: cube-single's episodes are ~64 steps when the first grasp holds, 150+ when it misses
+
+
+def cube_positions(port) -> np.ndarray:
+    """Observation indices of every cube's position (envs.parity.observation_blocks' 'cube{i}_pos')."""
+    from envs.parity import observation_blocks
+
+    blocks = observation_blocks(port)
+    return np.concatenate([np.arange(blocks[f'cube{i}_pos'].start, blocks[f'cube{i}_pos'].stop)
+                           for i in range(port.num_cubes)])
 
 
 def mcnemar_p(b: int, c: int) -> float:
@@ -37,29 +46,32 @@ def mcnemar_p(b: int, c: int) -> float:
 
 
 def first_step_over(a: np.ndarray, b: np.ndarray, tol: float) -> int | None:
-    """The first step index where two cube-position traces (compared over their common length) differ by > tol."""
+    """The first step index where two cube-position traces (T, 3 x cubes), compared over their common length,
+    put some cube more than tol apart."""
     n = min(len(a), len(b))
-    over = np.flatnonzero(np.linalg.norm(a[:n] - b[:n], axis=1) > tol)
+    apart = np.linalg.norm((a[:n] - b[:n]).reshape(n, -1, 3), axis=2).max(axis=1)
+    over = np.flatnonzero(apart > tol)
     return int(over[0]) if over.size else None
 
 
-def run_ogbench(ref, ob, goals, start_seed: int, noise: float, seed: int, max_steps: int):
+def run_ogbench(ref, ob, goals, start_seed: int, noise: float, seed: int, max_steps: int, cube: np.ndarray):
     """One OGBench episode from ref just reset with start_seed (its observation ob), with the oracle's noise
     stream of that episode."""
     from envs.oracles import CubeOraclePolicy
 
     policy = CubeOraclePolicy(ref, goals, 1, noise=noise, seed=seed, episode_seeds=[[start_seed]])
-    cubes, success, t = [ob[CUBE].copy()], False, 0
+    cubes, success, t = [ob[cube].copy()], False, 0
     for t in range(1, max_steps + 1):
         ob, _, terminated, truncated, info = ref.step(policy(ob.astype(np.float32)[None, None])[0, 0])
-        cubes.append(ob[CUBE].copy())
+        cubes.append(ob[cube].copy())
         success = bool(info['success'])
         if terminated or truncated:
             break
     return success, t, np.stack(cubes)
 
 
-def run_port(port, starts: dict, goals, start_seeds, noise: float, seed: int, max_steps: int, batch: int):
+def run_port(port, starts: dict, goals, start_seeds, noise: float, seed: int, max_steps: int, batch: int,
+             cube: np.ndarray):
     """The port's episodes from the copied starts, `batch` worlds per program, finished worlds skipped."""
     import jax
     import jax.numpy as jnp
@@ -73,7 +85,7 @@ def run_port(port, starts: dict, goals, start_seeds, noise: float, seed: int, ma
     groups = [jax.tree.map(lambda x, g=g: x[g:g + batch], states) for g in range(0, n, batch)]
     obs = np.array(states.obs)  # a writable copy
     start_obs = obs.copy()
-    cubes = [[o[CUBE].copy()] for o in obs]
+    cubes = [[o[cube].copy()] for o in obs]
     running, success, length = np.ones(n, bool), np.zeros(n, bool), np.zeros(n, int)
     for t in range(1, max_steps + 1):
         actions = np.asarray(policy(obs.astype(np.float32)[None]))[0]
@@ -86,7 +98,7 @@ def run_port(port, starts: dict, goals, start_seeds, noise: float, seed: int, ma
             for j, i in enumerate(idx):
                 if running[i]:
                     obs[i] = o[j]
-                    cubes[i].append(o[j, CUBE].copy())
+                    cubes[i].append(o[j, cube].copy())
                     success[i], length[i] = bool(s[j]), t
                     running[i] = not (d[j] or t == max_steps)
         if not running.any():
@@ -102,6 +114,9 @@ def main(argv=None) -> int:
     p.add_argument('--noise', type=float, default=0.1, help="plan-oracle noise (OGBench's data collection: 0.1)")
     p.add_argument('--impl', default='jax', choices=['jax', 'warp'])
     p.add_argument('--batch', type=int, default=16, help='MJX worlds per program (16: see envs.parity --rollout-batch)')
+    p.add_argument('--long-steps', type=int, default=None,
+                   help=f'episodes this long or longer count as long (the first grasp missed); default '
+                        f'{LONG_CUBE_SINGLE} for cube-single, none counted elsewhere')
     p.add_argument('--json')
     args = p.parse_args(argv)
     warnings.filterwarnings('ignore')
@@ -120,17 +135,19 @@ def main(argv=None) -> int:
         goals = port.task_goal_xyzs[task - 1:task]
         seeds = episode_seeds([task - 1], args.episodes, eval_round=args.seed)[0]
         max_steps = int(port.max_episode_steps)
+        cube = cube_positions(port)
+        long_steps = args.long_steps or (LONG_CUBE_SINGLE if args.env_id.startswith('cube-single-') else None)
         t0 = time.perf_counter()
         cpu, arrays = [], []
         for s in seeds:
             ob, _ = ref.reset(seed=int(s))
             arrays.append(port.reference_arrays(ref))  # the start state, before the episode moves it
-            cpu.append(run_ogbench(ref, ob, goals, int(s), args.noise, args.seed, max_steps))
+            cpu.append(run_ogbench(ref, ob, goals, int(s), args.noise, args.seed, max_steps, cube))
         t_cpu = time.perf_counter() - t0
         starts = {k: np.stack([a[k] for a in arrays]) for k in arrays[0]}
         t0 = time.perf_counter()
         m_success, m_length, m_cubes, start_obs = run_port(port, starts, goals, seeds, args.noise, args.seed,
-                                                           max_steps, args.batch)
+                                                           max_steps, args.batch, cube)
         t_mjx = time.perf_counter() - t0
 
     rows = []
@@ -138,26 +155,30 @@ def main(argv=None) -> int:
         c_success, c_length, c_cubes = cpu[e]
         rows.append({'start_seed': int(s), 'cpu_success': c_success, 'cpu_length': c_length,
                      'mjx_success': bool(m_success[e]), 'mjx_length': int(m_length[e]),
-                     'start_cube_err': float(np.abs(start_obs[e, CUBE] - c_cubes[0]).max()),
+                     'start_cube_err': float(np.abs(start_obs[e, cube] - c_cubes[0]).max()),
                      'cube_apart_1mm_step': first_step_over(c_cubes, m_cubes[e], 1e-3),
                      'cube_apart_1cm_step': first_step_over(c_cubes, m_cubes[e], 1e-2)})
     cs, ms = np.array([r['cpu_success'] for r in rows]), np.array([r['mjx_success'] for r in rows])
-    cl, ml = (np.array([r[k] for r in rows]) >= LONG for k in ('cpu_length', 'mjx_length'))
-    only = {k: (int((c & ~m).sum()), int((m & ~c).sum())) for k, c, m in (('success', cs, ms), ('long', cl, ml))}
-    summary = {
-        'episodes': len(rows), 'cpu_success': float(cs.mean()), 'mjx_success': float(ms.mean()),
-        'success_only_cpu': only['success'][0], 'success_only_mjx': only['success'][1],
-        'success_mcnemar_p': mcnemar_p(*only['success']),
-        'long_only_cpu': only['long'][0], 'long_only_mjx': only['long'][1], 'long_both': int((cl & ml).sum()),
-        'long_mcnemar_p': mcnemar_p(*only['long']),
-        'long_steps': LONG, 'max_start_cube_err': max(r['start_cube_err'] for r in rows),
-        'seconds': {'cpu': round(t_cpu, 1), 'mjx': round(t_mjx, 1)}}
+    c_len, m_len = (np.array([r[k] for r in rows]) for k in ('cpu_length', 'mjx_length'))
+
+    def discordant(name, c, m):  # pairs where only one side has the property, and McNemar's p for them
+        b, d = int((c & ~m).sum()), int((m & ~c).sum())
+        return {f'{name}_only_cpu': b, f'{name}_only_mjx': d, f'{name}_mcnemar_p': mcnemar_p(b, d)}
+
+    summary = {'episodes': len(rows), 'cpu_success': float(cs.mean()), 'mjx_success': float(ms.mean()),
+               **discordant('success', cs, ms), 'equal_lengths': int((c_len == m_len).sum())}
+    if long_steps:
+        cl, ml = c_len >= long_steps, m_len >= long_steps
+        summary.update(discordant('long', cl, ml), long_both=int((cl & ml).sum()), long_steps=long_steps)
+    summary.update({'max_start_cube_err': max(r['start_cube_err'] for r in rows),
+                    'seconds': {'cpu': round(t_cpu, 1), 'mjx': round(t_mjx, 1)}})
     out = {'env_id': args.env_id, 'impl': args.impl, 'seed': args.seed, 'noise': args.noise,
            'device': str(jax.devices()[0].device_kind), 'mjx_model_edits': model_edits.recorded(args.impl),
            'summary': summary, 'episodes': rows}
     print(f"{'start seed':>11} {'cpu':>9} {'mjx':>9} {'apart 1mm':>9} {'1cm':>5}")
     for r in rows:
-        if r['cpu_length'] >= LONG or r['mjx_length'] >= LONG or r['cpu_success'] != r['mjx_success']:
+        if r['cpu_length'] != r['mjx_length'] or r['cpu_success'] != r['mjx_success'] or \
+                (long_steps and max(r['cpu_length'], r['mjx_length']) >= long_steps):
             print(f"{r['start_seed']:>11} {int(r['cpu_success'])}/{r['cpu_length']:>3}{'':>4} "
                   f"{int(r['mjx_success'])}/{r['mjx_length']:>3}{'':>4} {str(r['cube_apart_1mm_step']):>9} "
                   f"{str(r['cube_apart_1cm_step']):>5}")
