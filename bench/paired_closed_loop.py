@@ -116,9 +116,11 @@ def main(argv=None) -> int:
     p.add_argument('--batch', type=int, default=16, help='MJX worlds per program (16: see envs.parity --rollout-batch)')
     p.add_argument('--long-steps', type=int, default=None,
                    help=f'episodes this long or longer count as long (the first grasp missed); default '
-                        f'{LONG_CUBE_SINGLE} for cube-single, none counted elsewhere')
+                        f'{LONG_CUBE_SINGLE} for cube-single, 0 (none counted) elsewhere')
     p.add_argument('--json')
     args = p.parse_args(argv)
+    if args.long_steps is not None and args.long_steps < 0:
+        p.error(f'--long-steps must be 0 (count none) or a number of control steps, got {args.long_steps}')
     warnings.filterwarnings('ignore')
     import jax
 
@@ -136,7 +138,8 @@ def main(argv=None) -> int:
         seeds = episode_seeds([task - 1], args.episodes, eval_round=args.seed)[0]
         max_steps = int(port.max_episode_steps)
         cube = cube_positions(port)
-        long_steps = args.long_steps or (LONG_CUBE_SINGLE if args.env_id.startswith('cube-single-') else None)
+        long_steps = args.long_steps if args.long_steps is not None else \
+            (LONG_CUBE_SINGLE if args.env_id.startswith('cube-single-') else 0)
         t0 = time.perf_counter()
         cpu, arrays = [], []
         for s in seeds:
