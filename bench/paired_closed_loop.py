@@ -6,11 +6,19 @@
 episode starts from OGBench's reset state (seeds as envs.parity's, `episode_seeds`), copied into the port
 (`state_from_arrays`), and both sides' plan oracles draw the same per-episode noise (envs.oracles), so an episode
 that one side solves quickly and the other retries or fails points at the physics. Per episode: success, length,
-and the first control step at which some cube's positions on the two sides differ by more than 1 mm and 1 cm.
+the first control step at which some cube's positions on the two sides differ by more than 0.1 mm, 1 mm and 1 cm
+(in metres: observations hold positions times XYZ_SCALE), which cube parts by 1 cm first, and the largest distance.
 Summary: the episodes of equal length, the discordant pairs (success; for cube-single also long episodes, where
 the first grasp missed: `--long-steps`) and McNemar's exact two-sided p for them. Both sides' oracles read
 float32 observations, as they do in envs.parity. cube-single and cube-double; CPU, float64 (impl='jax') or
 float32 (impl='warp').
+
+`--against ogbench --perturb EPS` is the yardstick for those figures: OGBench's env against itself, the second copy
+started with every cube moved EPS metres sideways (a seeded direction per cube and episode). How soon two OGBench
+runs part from a start EPS apart says how much of a parting between OGBench and the port the task's own chaos
+explains. `--perturb 0` must give identical episodes (a check of the harness).
+
+    python bench/paired_closed_loop.py cube-double-play-singletask-task4-v0 --against ogbench --perturb 1e-6
 """
 
 from __future__ import annotations
@@ -24,7 +32,10 @@ import warnings
 
 import numpy as np
 
+from envs.manipspace import XYZ_SCALE
+
 LONG_CUBE_SINGLE = 100  # control steps: cube-single's episodes are ~64 steps when the first grasp holds, 150+ when it misses
+APART_M = {'0.1mm': 1e-4, '1mm': 1e-3, '1cm': 1e-2}  # cube distances between the sides whose first step is reported
 
 
 def cube_positions(port) -> np.ndarray:
@@ -45,33 +56,65 @@ def mcnemar_p(b: int, c: int) -> float:
     return min(1.0, 2 * tail)
 
 
-def first_step_over(a: np.ndarray, b: np.ndarray, tol: float) -> int | None:
-    """The first step index where two cube-position traces (T, 3 x cubes), compared over their common length,
-    put some cube more than tol apart."""
+def cube_distances(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(T, cubes) distances in metres between two cube-position traces (T, 3 x cubes, observation units), over
+    their common length."""
     n = min(len(a), len(b))
-    apart = np.linalg.norm((a[:n] - b[:n]).reshape(n, -1, 3), axis=2).max(axis=1)
-    over = np.flatnonzero(apart > tol)
+    return np.linalg.norm((a[:n] - b[:n]).reshape(n, -1, 3), axis=2) / XYZ_SCALE
+
+
+def first_step_over(a: np.ndarray, b: np.ndarray, tol: float) -> int | None:
+    """The first step index where two cube-position traces (observation units) put some cube more than tol
+    metres apart."""
+    over = np.flatnonzero(cube_distances(a, b).max(axis=1) > tol)
     return int(over[0]) if over.size else None
 
 
-def run_ogbench(ref, ob, goals, start_seed: int, noise: float, seed: int, max_steps: int, cube: np.ndarray):
+def parting(a: np.ndarray, b: np.ndarray) -> dict:
+    """Where and how far two cube-position traces part: the first step over each APART_M distance, the cube
+    that passes 1 cm first, the largest distance (metres)."""
+    dist = cube_distances(a, b)
+    out = {f'cube_apart_{k}_step': first_step_over(a, b, tol) for k, tol in APART_M.items()}
+    t = out['cube_apart_1cm_step']
+    out['cube_apart_1cm_first'] = None if t is None else int(np.argmax(dist[t]))
+    out['max_cube_apart_m'] = float(dist.max())
+    return out
+
+
+def perturbed_start(ref, port, eps: float, rng: np.random.Generator) -> np.ndarray:
+    """Move every cube of OGBench's env ref (just reset) eps metres sideways in a random direction, as a start
+    a hair from the reset's; returns the observation there."""
+    u = ref.unwrapped
+    qpos, qvel = u._data.qpos.copy(), u._data.qvel.copy()
+    for adr in port.cube_qpos:
+        angle = rng.uniform(0, 2 * np.pi)
+        qpos[adr:adr + 2] += eps * np.array([np.cos(angle), np.sin(angle)])
+    u.set_state(qpos, qvel)  # and mj_forward, as the reset ends
+    return u.compute_observation()
+
+
+def run_ogbench(ref, ob, goals, start_seed: int, noise: float, seed: int, max_steps: int, snapshot=None):
     """One OGBench episode from ref just reset with start_seed (its observation ob), with the oracle's noise
-    stream of that episode."""
+    stream of that episode. With snapshot (the port's reference_arrays), also the state before every step and
+    the action taken there."""
     from envs.oracles import CubeOraclePolicy
 
     policy = CubeOraclePolicy(ref, goals, 1, noise=noise, seed=seed, episode_seeds=[[start_seed]])
-    cubes, success, t = [ob[cube].copy()], False, 0
+    trace, states, actions, success, t = [ob.copy()], [], [], False, 0
     for t in range(1, max_steps + 1):
-        ob, _, terminated, truncated, info = ref.step(policy(ob.astype(np.float32)[None, None])[0, 0])
-        cubes.append(ob[cube].copy())
+        action = policy(ob.astype(np.float32)[None, None])[0, 0]
+        if snapshot is not None:
+            states.append(snapshot(ref))
+            actions.append(np.asarray(action, np.float64))
+        ob, _, terminated, truncated, info = ref.step(action)
+        trace.append(ob.copy())
         success = bool(info['success'])
         if terminated or truncated:
             break
-    return success, t, np.stack(cubes)
+    return success, t, np.stack(trace), (states, actions)
 
 
-def run_port(port, starts: dict, goals, start_seeds, noise: float, seed: int, max_steps: int, batch: int,
-             cube: np.ndarray):
+def run_port(port, starts: dict, goals, start_seeds, noise: float, seed: int, max_steps: int, batch: int):
     """The port's episodes from the copied starts, `batch` worlds per program, finished worlds skipped."""
     import jax
     import jax.numpy as jnp
@@ -84,8 +127,7 @@ def run_port(port, starts: dict, goals, start_seeds, noise: float, seed: int, ma
     policy = CubeOraclePolicy(port.reference, goals, n, noise=noise, seed=seed, episode_seeds=np.asarray(start_seeds)[None])
     groups = [jax.tree.map(lambda x, g=g: x[g:g + batch], states) for g in range(0, n, batch)]
     obs = np.array(states.obs)  # a writable copy
-    start_obs = obs.copy()
-    cubes = [[o[cube].copy()] for o in obs]
+    traces = [[o.copy()] for o in obs]
     running, success, length = np.ones(n, bool), np.zeros(n, bool), np.zeros(n, int)
     for t in range(1, max_steps + 1):
         actions = np.asarray(policy(obs.astype(np.float32)[None]))[0]
@@ -98,12 +140,12 @@ def run_port(port, starts: dict, goals, start_seeds, noise: float, seed: int, ma
             for j, i in enumerate(idx):
                 if running[i]:
                     obs[i] = o[j]
-                    cubes[i].append(o[j, cube].copy())
+                    traces[i].append(o[j].copy())
                     success[i], length[i] = bool(s[j]), t
                     running[i] = not (d[j] or t == max_steps)
         if not running.any():
             break
-    return success, length, [np.stack(c) for c in cubes], start_obs
+    return success, length, [np.stack(c) for c in traces]
 
 
 def main(argv=None) -> int:
@@ -113,14 +155,25 @@ def main(argv=None) -> int:
     p.add_argument('--seed', type=int, default=0, help="as envs.parity's --seed: the episodes' start and noise seeds")
     p.add_argument('--noise', type=float, default=0.1, help="plan-oracle noise (OGBench's data collection: 0.1)")
     p.add_argument('--impl', default='jax', choices=['jax', 'warp'])
+    p.add_argument('--against', default='mjx', choices=['mjx', 'ogbench'],
+                   help="the second side: the MJX port, or OGBench's env again from a perturbed start (--perturb)")
+    p.add_argument('--perturb', type=float, metavar='EPS',
+                   help='--against ogbench: metres each cube of the second side starts moved sideways')
     p.add_argument('--batch', type=int, default=16, help='MJX worlds per program (16: see envs.parity --rollout-batch)')
     p.add_argument('--long-steps', type=int, default=None,
                    help=f'episodes this long or longer count as long (the first grasp missed); default '
                         f'{LONG_CUBE_SINGLE} for cube-single, 0 (none counted) elsewhere')
     p.add_argument('--json')
+    p.add_argument('--traces', metavar='NPZ', help="save both sides' observations of every step: cpu_E and "
+                   f"<other>_E for episode E (float64; cube positions are x{XYZ_SCALE:g} metres)")
     args = p.parse_args(argv)
     if args.long_steps is not None and args.long_steps < 0:
         p.error(f'--long-steps must be 0 (count none) or a number of control steps, got {args.long_steps}')
+    if (args.against == 'ogbench') != (args.perturb is not None):
+        p.error('--perturb EPS goes with --against ogbench, and --against ogbench needs it (0: identical starts)')
+    if args.perturb is not None and args.perturb < 0:
+        p.error(f'--perturb is a distance in metres, got {args.perturb}')
+    other = 'mjx' if args.against == 'mjx' else 'perturbed'  # the second side's name in the output
     warnings.filterwarnings('ignore')
     import jax
 
@@ -145,50 +198,69 @@ def main(argv=None) -> int:
         for s in seeds:
             ob, _ = ref.reset(seed=int(s))
             arrays.append(port.reference_arrays(ref))  # the start state, before the episode moves it
-            cpu.append(run_ogbench(ref, ob, goals, int(s), args.noise, args.seed, max_steps, cube))
+            cpu.append(run_ogbench(ref, ob, goals, int(s), args.noise, args.seed, max_steps))
         t_cpu = time.perf_counter() - t0
-        starts = {k: np.stack([a[k] for a in arrays]) for k in arrays[0]}
         t0 = time.perf_counter()
-        m_success, m_length, m_cubes, start_obs = run_port(port, starts, goals, seeds, args.noise, args.seed,
-                                                           max_steps, args.batch, cube)
-        t_mjx = time.perf_counter() - t0
+        if args.against == 'mjx':
+            starts = {k: np.stack([a[k] for a in arrays]) for k in arrays[0]}
+            o_success, o_length, o_obs = run_port(port, starts, goals, seeds, args.noise, args.seed, max_steps,
+                                                  args.batch)
+        else:
+            perturbed = []
+            for s in seeds:
+                ref.reset(seed=int(s))
+                ob = perturbed_start(ref, port, args.perturb, np.random.default_rng([args.seed, int(s)]))
+                perturbed.append(run_ogbench(ref, ob, goals, int(s), args.noise, args.seed, max_steps))
+            o_success, o_length, o_obs, _ = zip(*perturbed)
+        t_other = time.perf_counter() - t0
 
     rows = []
     for e, s in enumerate(seeds):
-        c_success, c_length, c_cubes = cpu[e]
+        c_success, c_length, c_obs, _ = cpu[e]
+        c_cubes, o_cubes = c_obs[:, cube], o_obs[e][:, cube]
+        start_err = float(np.abs(o_cubes[0] - c_cubes[0]).max() / XYZ_SCALE)
         rows.append({'start_seed': int(s), 'cpu_success': c_success, 'cpu_length': c_length,
-                     'mjx_success': bool(m_success[e]), 'mjx_length': int(m_length[e]),
-                     'start_cube_err': float(np.abs(start_obs[e, cube] - c_cubes[0]).max()),
-                     'cube_apart_1mm_step': first_step_over(c_cubes, m_cubes[e], 1e-3),
-                     'cube_apart_1cm_step': first_step_over(c_cubes, m_cubes[e], 1e-2)})
-    cs, ms = np.array([r['cpu_success'] for r in rows]), np.array([r['mjx_success'] for r in rows])
-    c_len, m_len = (np.array([r[k] for r in rows]) for k in ('cpu_length', 'mjx_length'))
+                     f'{other}_success': bool(o_success[e]), f'{other}_length': int(o_length[e]),
+                     'start_cube_err_m': start_err, **parting(c_cubes, o_cubes)})
+    cs, ms = np.array([r['cpu_success'] for r in rows]), np.array([r[f'{other}_success'] for r in rows])
+    c_len, m_len = (np.array([r[k] for r in rows]) for k in ('cpu_length', f'{other}_length'))
 
     def discordant(name, c, m):  # pairs where only one side has the property, and McNemar's p for them
         b, d = int((c & ~m).sum()), int((m & ~c).sum())
-        return {f'{name}_only_cpu': b, f'{name}_only_mjx': d, f'{name}_mcnemar_p': mcnemar_p(b, d)}
+        return {f'{name}_only_cpu': b, f'{name}_only_{other}': d, f'{name}_mcnemar_p': mcnemar_p(b, d)}
 
-    summary = {'episodes': len(rows), 'cpu_success': float(cs.mean()), 'mjx_success': float(ms.mean()),
+    summary = {'episodes': len(rows), 'cpu_success': float(cs.mean()), f'{other}_success': float(ms.mean()),
                **discordant('success', cs, ms), 'equal_lengths': int((c_len == m_len).sum())}
     if long_steps:
         cl, ml = c_len >= long_steps, m_len >= long_steps
         summary.update(discordant('long', cl, ml), long_both=int((cl & ml).sum()), long_steps=long_steps)
-    summary.update({'max_start_cube_err': max(r['start_cube_err'] for r in rows),
-                    'seconds': {'cpu': round(t_cpu, 1), 'mjx': round(t_mjx, 1)}})
-    out = {'env_id': args.env_id, 'impl': args.impl, 'seed': args.seed, 'noise': args.noise,
-           'device': str(jax.devices()[0].device_kind), 'mjx_model_edits': model_edits.recorded(args.impl),
+    for k in APART_M:  # episodes whose cubes never part that far, and the median first step of the others
+        steps = [r[f'cube_apart_{k}_step'] for r in rows if r[f'cube_apart_{k}_step'] is not None]
+        summary[f'never_apart_{k}'] = len(rows) - len(steps)
+        summary[f'median_apart_{k}_step'] = float(np.median(steps)) if steps else None
+    summary.update({'max_start_cube_err_m': max(r['start_cube_err_m'] for r in rows),
+                    'seconds': {'cpu': round(t_cpu, 1), other: round(t_other, 1)}})
+    out = {'env_id': args.env_id, 'against': args.against, 'seed': args.seed, 'noise': args.noise,
            'summary': summary, 'episodes': rows}
-    print(f"{'start seed':>11} {'cpu':>9} {'mjx':>9} {'apart 1mm':>9} {'1cm':>5}")
+    if args.against == 'mjx':
+        out.update(impl=args.impl, device=str(jax.devices()[0].device_kind), mjx_model_edits=model_edits.recorded(args.impl))
+    else:
+        out.update(perturb_m=args.perturb)
+    print(f"{'start seed':>11} {'cpu':>9} {other:>9} {'apart 0.1mm':>11} {'1mm':>5} {'1cm':>5}")
     for r in rows:
-        if r['cpu_length'] != r['mjx_length'] or r['cpu_success'] != r['mjx_success'] or \
-                (long_steps and max(r['cpu_length'], r['mjx_length']) >= long_steps):
+        if r['cpu_length'] != r[f'{other}_length'] or r['cpu_success'] != r[f'{other}_success'] or \
+                (long_steps and max(r['cpu_length'], r[f'{other}_length']) >= long_steps):
             print(f"{r['start_seed']:>11} {int(r['cpu_success'])}/{r['cpu_length']:>3}{'':>4} "
-                  f"{int(r['mjx_success'])}/{r['mjx_length']:>3}{'':>4} {str(r['cube_apart_1mm_step']):>9} "
+                  f"{int(r[f'{other}_success'])}/{r[f'{other}_length']:>3}{'':>4} "
+                  f"{str(r['cube_apart_0.1mm_step']):>11} {str(r['cube_apart_1mm_step']):>5} "
                   f"{str(r['cube_apart_1cm_step']):>5}")
     print(json.dumps(summary))
     if args.json:
         with open(args.json, 'w') as f:
             json.dump(out, f, indent=1)
+    if args.traces:
+        np.savez_compressed(args.traces, **{f'cpu_{e}': cpu[e][2] for e in range(len(rows))},
+                            **{f'{other}_{e}': np.asarray(o_obs[e]) for e in range(len(rows))})
     return 0
 
 

@@ -7,10 +7,12 @@ one variant per process (compare their --obs-out files with --compare).
 --patch active-line-search: the line search run for every world of the batch against only for the worlds whose
 Newton solve is still going;
 --patch kinematics: MJX's body-tree scan in forward kinematics against the one with optimization barriers
-between tree levels (docs/parity.md, findings 21, 25 and 24).
+between tree levels (docs/parity.md, findings 21, 25 and 24);
+--patch box-box: MJX's box-box collider (at most 4 contacts a pair) against C MuJoCo's rules (envs.physics.box_box_c,
+up to 8; finding 49): more contact slots, so this one is about cost, and the observations differ wherever boxes touch.
 Both variants step the same vmapped batch of resets with the same random actions (float64); the script
 prints the compile time, the time per control step and the largest observation difference (0 or rounding
-expected). --trace DIR also records a profiler trace of one more control step of the variant run last
+expected, except for box-box). --trace DIR also records a profiler trace of one more control step of the variant run last
 (summarise it with bench/trace_summary.py DIR).
 """
 
@@ -25,7 +27,8 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import jax
 import numpy as np
-from mujoco.mjx._src import scan, solver
+from mujoco import mjx
+from mujoco.mjx._src import collision_convex, collision_driver, scan, solver
 
 from envs import physics, registry
 
@@ -36,7 +39,17 @@ PATCHES = {  # name: (module, attribute, [(label, MJX's own), (label, envs.physi
                                                    ('active', physics._linesearch_of_active_worlds)]),
     'kinematics': (scan, 'body_tree',
                    [('mjx fused', physics._mjx_body_tree), ('barriers', physics._body_tree_with_barriers)]),
+    'box-box': (collision_driver._COLLISION_FUNC, (mjx.GeomType.BOX, mjx.GeomType.BOX),
+                [('mjx box_box', collision_convex.box_box), ('c rules', physics._box_box_collider)]),
 }
+
+
+def install(module, attr, fn) -> None:
+    """Put fn in place: an attribute of a module, or an entry of a table (the collision driver's)."""
+    if isinstance(module, dict):
+        module[attr] = fn
+    else:
+        setattr(module, attr, fn)
 
 
 def main(argv=None) -> int:
@@ -63,7 +76,7 @@ def main(argv=None) -> int:
         p.error('env_id is required (except with --compare)')
     jax.config.update('jax_enable_x64', True)
     env = registry.make(args.env_id)
-    state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(3), args.worlds))
+    keys = jax.random.split(jax.random.PRNGKey(3), args.worlds)
     actions = jax.random.uniform(jax.random.PRNGKey(1), (args.steps + 1, args.worlds, env.action_size),
                                  minval=-1.0, maxval=1.0)
     held = jax.random.uniform(jax.random.PRNGKey(2), (args.warmup // 10 + 1, args.worlds, env.action_size),
@@ -73,7 +86,8 @@ def main(argv=None) -> int:
     module, attr, (theirs, ours) = PATCHES[args.patch]
     variants = {None: [theirs, ours], 'mjx': [theirs], 'ours': [ours]}[args.only]
     for name, fn in variants:
-        setattr(module, attr, fn)
+        install(module, attr, fn)
+        state = jax.jit(jax.vmap(env.reset))(keys)  # per variant: a collider sizes the state's contact slots
         step = jax.jit(jax.vmap(env.step))  # a fresh jit: the variant is picked at trace time
         t0 = time.perf_counter()
         s = jax.block_until_ready(step(state, actions[0]))
@@ -91,8 +105,10 @@ def main(argv=None) -> int:
         per_step = (time.perf_counter() - t0) / args.steps
         obs[name] = np.asarray(s.obs)
         rows.append((name, first, per_step))
-        print(f'{name:<11} compile+first step {first:7.1f} s   per control step {per_step:8.4f} s', flush=True)
-    setattr(module, attr, ours[1])  # envs.physics' version stays installed, as on import
+        slots = state.data._impl.contact.dist.shape[-1]  # contact slots per world (MJX-JAX)
+        print(f'{name:<11} compile+first step {first:7.1f} s   per control step {per_step:8.4f} s   '
+              f'{slots} contact slots', flush=True)
+    install(module, attr, ours[1])  # envs.physics' version stays installed, as on import
     if args.obs_out:
         np.save(args.obs_out, obs[variants[-1][0]])
     if args.trace:

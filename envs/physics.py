@@ -18,7 +18,13 @@ per world and solver iteration; 20 worlds ran out of 35 GB) and a trace that gro
 (the slow compiles). `_update_gradient_elliptic` computes the same sum, J^T diag(D active) J plus
 J_c^T H_c J_c for every cone, with gathers and one einsum per cone size.
 
-Face-clipping contact manifolds (box-box) no longer repeat a point (`_manifold_without_duplicates`).
+Box-box contacts are C MuJoCo's (`box_box_c`, mjc_BoxBox's rules in JAX: up to 8 face-clipping points or one
+edge-edge point, C's face preference; MJX's own keeps at most 4 and picks edges differently, which gave stacked
+cubes another contact set in about half their steps, docs/parity.md finding 49); so are plane-box contacts
+(`plane_box_c`: every corner below the centre within the margin, where MJX's kept only corners within 1 mm of the
+deepest), and quaternions are normalised by C's rule (`_normalize_quaternions_as_c`), without which a cube resting
+exactly on the table touched it in MJX and not in C. MJX's face-clipping manifold,
+still used for convex-convex pairs, no longer repeats a point (`_manifold_without_duplicates`).
 It runs MJX's line search as a while loop (`_line_search_loop`: the same values, and a batch no longer pays
 for all opt.ls_iterations steps). It replaces MJX's plane-capsule collision frame by C MuJoCo's. Both align
 the first tangent with the capsule axis, but MJX falls back to a fixed axis whenever the axis' projection on
@@ -184,6 +190,250 @@ def _manifold_without_duplicates(*args):
 
 
 _mjx_collision_convex._create_contact_manifold = _manifold_without_duplicates
+
+
+# C MuJoCo's box-box collider (mjc_BoxBox, checked against 4.0.1 in tests/test_envs_physics.py), in JAX.
+# Tolerances in float64 / float32, as C's double / single builds.
+_BOXBOX_EPS = {'float64': {'sep': 1e-13, 'par': 1e-16, 'sgn': 1e-9, 'dup': 1e-14},
+               'float32': {'sep': 1e-6, 'par': 1e-7, 'sgn': 1e-5, 'dup': 1e-10}}
+_BOXBOX_EDGEBIAS = 1e-6
+BOXBOX_MAXCON = 8  # a box face (4 corners) clipped by the 4 side planes of another face keeps at most 8
+
+
+def _clip_half_plane(poly, n, coord: int, sign: float, limit):
+    """Sutherland-Hodgman: the polygon poly[:n] (cyclic, slots (K, 3), z carried along) cut to
+    sign * v[coord] <= limit. Returns the new slots and count; order is C's (each vertex if inside, then the
+    crossing of its outgoing edge)."""
+    k = poly.shape[0]
+    idx = jnp.arange(k)
+    valid = idx < n
+    nxt = jnp.where(idx + 1 >= n, 0, idx + 1)
+    q = poly[nxt]
+    dp = sign * poly[:, coord] - limit
+    dq = sign * q[:, coord] - limit
+    emit_p = valid & (dp <= 0)
+    emit_x = valid & (((dp < 0) & (dq > 0)) | ((dp > 0) & (dq < 0)))
+    t = dp / jnp.where(emit_x, dp - dq, 1.0)
+    cross = poly + t[:, None] * (q - poly)
+    cand = jnp.stack([poly, cross], axis=1).reshape(2 * k, 3)  # p_0, x_0, p_1, x_1, ...
+    keep = jnp.stack([emit_p, emit_x], axis=1).reshape(2 * k)
+    slot = jnp.where(keep, jnp.cumsum(keep) - 1, 2 * k)  # compacted position; dropped ones go past the end
+    out = jnp.zeros((2 * k + 1, 3), poly.dtype).at[slot].set(cand)[:k]
+    return out, jnp.minimum(keep.sum(), k)
+
+
+def _box_box_face(code: int, rot, pos21, pos12, mat1, pos1, size1, mat2, pos2, size2, margin, dup_eps):
+    """Contacts of the face case with face `code` (0-2: a face of box 1, 3-5: of box 2) as the reference:
+    the incident box's most opposed face clipped to the reference face, corners within the margin kept."""
+    ref1 = code < 3
+    a = code % 3
+    sizeref, sizeinc = (size1, size2) if ref1 else (size2, size1)
+    posref, matref = (pos1, mat1) if ref1 else (pos2, mat2)
+    posoi = pos21 if ref1 else pos12
+    rinc = rot if ref1 else rot.T  # rinc[r, c]: component r of incident axis c, in the reference frame
+    sgn = jnp.where(posoi[a] >= 0, 1.0, -1.0)
+    binc = jnp.argmax(jnp.abs(rinc[a]))  # the first of equal ones, as C's strict comparison
+    tinc = jnp.where(sgn * rinc[a, binc] > 0, -1.0, 1.0)
+    bu, bv = (binc + 1) % 3, (binc + 2) % 3
+    ax, ay = (a + 1) % 3, (a + 2) % 3
+    rows = jnp.array([ax, ay, a])
+    cx = posoi[rows] + tinc * sizeinc[binc] * rinc[rows, binc]
+    du, dv = sizeinc[bu] * rinc[rows, bu], sizeinc[bv] * rinc[rows, bv]
+    cx = cx.at[2].set(sgn * cx[2] - sizeref[a])
+    du, dv = du.at[2].multiply(sgn), dv.at[2].multiply(sgn)
+    signs = jnp.array([[1.0, 1.0], [-1.0, 1.0], [-1.0, -1.0], [1.0, -1.0]])
+    poly = jnp.zeros((BOXBOX_MAXCON, 3), rot.dtype).at[:4].set(
+        cx + signs[:, :1] * du + signs[:, 1:] * dv)
+    n = jnp.asarray(4)
+    for coord, sign, limit in ((0, 1.0, sizeref[ax]), (0, -1.0, sizeref[ax]), (1, 1.0, sizeref[ay]),
+                               (1, -1.0, sizeref[ay])):
+        poly, n = _clip_half_plane(poly, n, coord, sign, limit)
+    # accept vertices in the margin band, skipping near-repeats of an accepted one (clipping at corners)
+    dupe2 = dup_eps * (sizeref[ax] ** 2 + sizeref[ay] ** 2)
+    accepted = jnp.zeros(BOXBOX_MAXCON, bool)
+    for k in range(BOXBOX_MAXCON):
+        near = jnp.sum((poly[:k, :2] - poly[k, :2]) ** 2, axis=1) < dupe2
+        ok = (k < n) & (poly[k, 2] <= margin) & ~jnp.any(near & accepted[:k])
+        accepted = accepted.at[k].set(ok)
+    order = jnp.argsort(~accepted, stable=True)  # accepted first, in their order
+    poly, accepted = poly[order], accepted[order]
+    nsign = sgn if ref1 else -sgn
+    normal = nsign * matref[:, a]
+    posc = jnp.zeros((BOXBOX_MAXCON, 3), rot.dtype)
+    posc = posc.at[:, ax].set(poly[:, 0]).at[:, ay].set(poly[:, 1]).at[:, a].set(sgn * (sizeref[a] + 0.5 * poly[:, 2]))
+    pos = posc @ matref.T + posref
+    dist = jnp.where(accepted, poly[:, 2], 1.0)
+    return dist, pos, jnp.broadcast_to(normal, (BOXBOX_MAXCON, 3))
+
+
+def _box_box_edge(i: int, j: int, rot, pos21, mat1, pos1, size1, size2, sgn_eps):
+    """The contact of the edge case with box 1's axis i crossed with box 2's axis j: the midpoint of the
+    closest points of the two supporting edges, its depth along the axis."""
+    i1, i2, j1, j2 = (i + 1) % 3, (i + 2) % 3, (j + 1) % 3, (j + 2) % 3
+    axis = jnp.zeros(3, rot.dtype).at[i1].set(-rot[i2, j]).at[i2].set(rot[i1, j])
+    axis = axis / jnp.maximum(jnp.linalg.norm(axis), mujoco.mjMINVAL)
+    axis = jnp.where(axis @ pos21 < 0, -axis, axis)  # from box 1 towards box 2
+    a2 = rot.T @ axis
+    # a near-zero component leaves the supporting edge ambiguous: try both signs (one per box at most)
+    amb1 = jnp.where(jnp.abs(axis[i1]) < sgn_eps, i1, jnp.where(jnp.abs(axis[i2]) < sgn_eps, i2, -1))
+    amb2 = jnp.where(jnp.abs(a2[j1]) < sgn_eps, j1, jnp.where(jnp.abs(a2[j2]) < sgn_eps, j2, -1))
+    d2 = rot[:, j]
+    b = d2[i]
+    denom = 1 - b * b
+    best = []
+    for v1 in (0, 1):
+        for v2 in (0, 1):
+            c1 = jnp.zeros(3, rot.dtype).at[i1].set(jnp.where(axis[i1] >= 0, size1[i1], -size1[i1]))
+            c1 = c1.at[i2].set(jnp.where(axis[i2] >= 0, size1[i2], -size1[i2]))
+            if v1:
+                c1 = jnp.where(jnp.arange(3) == amb1, -c1, c1)
+            cc = jnp.zeros(3, rot.dtype).at[j1].set(jnp.where(a2[j1] >= 0, -size2[j1], size2[j1]))
+            cc = cc.at[j2].set(jnp.where(a2[j2] >= 0, -size2[j2], size2[j2]))
+            if v2:
+                cc = jnp.where(jnp.arange(3) == amb2, -cc, cc)
+            c2 = rot @ cc + pos21
+            e = c2 - c1
+            d1e, d2e = e[i], d2 @ e
+            s = jnp.where(denom < mujoco.mjMINVAL, 0.0, (d1e - b * d2e) / jnp.where(denom < mujoco.mjMINVAL, 1.0, denom))
+            s = jnp.clip(s, -size1[i], size1[i])
+            t = jnp.clip(b * s - d2e, -size2[j], size2[j])
+            s = jnp.clip(d1e + b * t, -size1[i], size1[i])
+            p1 = c1.at[i].add(s)
+            p2 = c2 + t * d2
+            tried = ((amb1 >= 0) | (v1 == 0)) & ((amb2 >= 0) | (v2 == 0))
+            best.append((jnp.where(tried, jnp.sum((p2 - p1) ** 2), jnp.inf), p1, p2))
+    k = jnp.argmin(jnp.stack([g for g, _, _ in best]))  # the first of equal ones, as C's strict comparison
+    w1, w2 = jnp.stack([p for _, p, _ in best])[k], jnp.stack([p for _, _, p in best])[k]
+    dist = (w2 - w1) @ axis
+    return dist, mat1 @ (0.5 * (w1 + w2)) + pos1, mat1 @ axis
+
+
+def box_box_c(pos1, mat1, size1, pos2, mat2, size2, margin):
+    """Contacts between two boxes as C MuJoCo's mjc_BoxBox makes them: (BOXBOX_MAXCON,) dist (1 where
+    unused), (.., 3) pos and normal (from box 1 to box 2).
+
+    Stage 1 is the separating-axis test over the 6 face normals and the 9 edge crossings. An edge axis
+    wins only if it beats the best face by a small relative bias, and it is replaced by the face when they
+    are within 8 degrees and 5% of depth. An edge win gives one contact (closest points of the two edges);
+    a face win clips the other box's most opposed face to the reference face and keeps every corner within
+    the margin: up to 8 contacts where MJX's own box_box keeps 4 (or 1 for edges), so stacked cubes got a
+    different contact set in about half their steps (docs/parity.md, finding 49)."""
+    eps = _BOXBOX_EPS['float64' if pos1.dtype == jnp.float64 else 'float32']
+    rot = mat1.T @ mat2  # columns: box 2's axes in box 1's frame
+    rotabs = jnp.abs(rot)
+    pos21, pos12 = mat1.T @ (pos2 - pos1), mat2.T @ (pos1 - pos2)
+    septol = margin + eps['sep'] * (size1.sum() + size2.sum())
+    face_sep = jnp.concatenate([jnp.abs(pos21) - size1 - rotabs @ size2, jnp.abs(pos12) - size2 - rotabs.T @ size1])
+    separated = jnp.any(face_sep > septol)
+    code_face = jnp.argmax(face_sep)
+    sep_face = face_sep[code_face]
+    code, sep_best = code_face, sep_face
+    for i in range(3):  # edge axes in C's order, each against the best so far
+        for j in range(3):
+            i1, i2, j1, j2 = (i + 1) % 3, (i + 2) % 3, (j + 1) % 3, (j + 2) % 3
+            ax1, ax2 = -rot[i2, j], rot[i1, j]
+            norm2 = ax1 * ax1 + ax2 * ax2
+            usable = norm2 >= eps['par']
+            inv = 1 / jnp.sqrt(jnp.where(usable, norm2, 1.0))
+            ax1, ax2 = ax1 * inv, ax2 * inv
+            radius1 = size1[i1] * jnp.abs(ax1) + size1[i2] * jnp.abs(ax2)
+            radius2 = (size2[j1] * jnp.abs(ax1 * rot[i1, j1] + ax2 * rot[i2, j1])
+                       + size2[j2] * jnp.abs(ax1 * rot[i1, j2] + ax2 * rot[i2, j2]))
+            sep = jnp.abs(ax1 * pos21[i1] + ax2 * pos21[i2]) - radius1 - radius2
+            separated |= usable & (sep > septol)
+            wins = usable & (sep - _BOXBOX_EDGEBIAS * jnp.abs(sep) > sep_best) & (sep > sep_face)
+            code, sep_best = jnp.where(wins, 6 + 3 * i + j, code), jnp.where(wins, sep, sep_best)
+    # an edge axis within ~8 degrees of the best face axis and not 5% deeper gives way to the face
+    ei, ej = (code - 6) // 3, (code - 6) % 3
+    e_axis = jnp.zeros(3, rot.dtype)
+    e_axis = e_axis.at[(ei + 1) % 3].set(-rot[(ei + 2) % 3, ej]).at[(ei + 2) % 3].set(rot[(ei + 1) % 3, ej])
+    e_axis = e_axis / jnp.maximum(jnp.linalg.norm(e_axis), mujoco.mjMINVAL)
+    face_axis = jnp.where(code_face < 3, jnp.eye(3, dtype=rot.dtype)[code_face % 3], rot[:, code_face % 3])
+    face_dot = jnp.abs(e_axis @ face_axis)
+    to_face = (code >= 6) & (face_dot > 0.99) & (sep_best < sep_face + 0.05 * jnp.abs(sep_face) + mujoco.mjMINVAL)
+    code = jnp.where(to_face, code_face, code)
+
+    faces = [_box_box_face(c, rot, pos21, pos12, mat1, pos1, size1, mat2, pos2, size2, margin, eps['dup'])
+             for c in range(6)]
+    edges = [_box_box_edge(i, j, rot, pos21, mat1, pos1, size1, size2, eps['sgn']) for i in range(3) for j in range(3)]
+    edge_dist = jnp.stack([e[0] for e in edges])[jnp.maximum(code - 6, 0)]
+    edge_contact = (
+        jnp.full(BOXBOX_MAXCON, 1.0, rot.dtype).at[0].set(jnp.where(edge_dist > septol, 1.0, edge_dist)),
+        jnp.broadcast_to(jnp.stack([e[1] for e in edges])[jnp.maximum(code - 6, 0)], (BOXBOX_MAXCON, 3)),
+        jnp.broadcast_to(jnp.stack([e[2] for e in edges])[jnp.maximum(code - 6, 0)], (BOXBOX_MAXCON, 3)))
+    face_contact = tuple(jnp.stack([f[k] for f in faces])[jnp.minimum(code, 5)] for k in range(3))
+    dist, pos, normal = (jnp.where((code >= 6).reshape((-1,) + (1,) * (f.ndim - 1)), e, f)
+                         for e, f in zip(edge_contact, face_contact))
+    return jnp.where(separated, 1.0, dist), pos, normal
+
+
+def _box_box_collider(m, d, key, geom):
+    """box_box_c for every box pair of one collision-driver group, with the driver's margin."""
+    g1, g2 = geom.T
+    margin = m.geom_margin[g1] + m.geom_margin[g2]  # the driver's includemargin for non-<pair> geoms
+    dist, pos, n = jax.vmap(box_box_c)(d.geom_xpos[g1], d.geom_xmat[g1], m.geom_size[g1],
+                                       d.geom_xpos[g2], d.geom_xmat[g2], m.geom_size[g2], margin)
+    frame = jax.vmap(jax.vmap(_mjx_math.make_frame))(n)
+    return dist.reshape(-1), pos.reshape(-1, 3), frame.reshape(-1, 3, 3)
+
+
+_box_box_collider.ncon = BOXBOX_MAXCON
+_mjx_collision_driver._COLLISION_FUNC[(mjx.GeomType.BOX, mjx.GeomType.BOX)] = _box_box_collider
+
+
+def plane_box_c(plane_pos, plane_mat, pos, mat, size, margin):
+    """Plane-box contacts as C MuJoCo's mjc_PlaneBox makes them: the box's corners on the plane's side of
+    its centre and within the margin, the first 4 in corner order, each at the midpoint between corner and
+    plane. MJX's plane_convex keeps only corners within 1 mm of the deepest, so a cube pressed tilted into
+    the table lost its shallower corners (docs/parity.md, finding 49). Returns (4,) dist (1 where unused),
+    (4, 3) pos."""
+    norm = plane_mat[:, 2]
+    dist = (pos - plane_pos) @ norm
+    signs = jnp.array([[1.0 if i & 1 else -1.0, 1.0 if i & 2 else -1.0, 1.0 if i & 4 else -1.0] for i in range(8)])
+    corners = (signs * size) @ mat.T  # relative to the box centre
+    ldist = corners @ norm
+    keep = (dist + ldist <= margin) & (ldist <= 0)
+    slot = jnp.where(keep, jnp.cumsum(keep) - 1, 8)
+    first = [jnp.argmax(slot == k) for k in range(4)]  # the corner filling contact slot k
+    used = jnp.array([jnp.any(slot == k) for k in range(4)])
+    depth = jnp.where(used, dist + ldist[jnp.stack(first)], 1.0)
+    points = pos + corners[jnp.stack(first)] - 0.5 * depth[:, None] * norm
+    return depth, points
+
+
+def _plane_box_collider(m, d, key, geom):
+    """plane_box_c for every plane-box pair of one collision-driver group, with the driver's margin."""
+    g1, g2 = geom.T
+    margin = m.geom_margin[g1] + m.geom_margin[g2]  # the driver's includemargin for non-<pair> geoms
+    dist, pos = jax.vmap(plane_box_c)(d.geom_xpos[g1], d.geom_xmat[g1], d.geom_xpos[g2], d.geom_xmat[g2],
+                                      m.geom_size[g2], margin)
+    frame = jax.vmap(_mjx_math.make_frame)(d.geom_xmat[g1][:, :, 2])
+    frame = jnp.repeat(frame, 4, axis=0)
+    return dist.reshape(-1), pos.reshape(-1, 3), frame
+
+
+_plane_box_collider.ncon = 4
+_mjx_collision_driver._COLLISION_FUNC[(mjx.GeomType.PLANE, mjx.GeomType.BOX)] = _plane_box_collider
+
+
+_mjx_normalize = _mjx_math.normalize
+
+
+def _normalize_quaternions_as_c(x, axis=None):
+    """MJX's normalize, except for a single quaternion, which gets C MuJoCo's mju_normalize4: left as it is
+    when its norm is within mjMINVAL of 1, else multiplied by 1 / norm. MJX always divided, so a free body's
+    rotation matrix differed from C's in the last bit (a cube's zz entry 1 + 2e-16 where C has 1 - 1e-16), and
+    a cube resting exactly on the table at a reset touched it in MJX (dist -3e-18) but not in C. Used by
+    forward kinematics (free and ball joints) and quaternion integration, as mju_normalize4 is in C."""
+    if axis is not None or x.ndim != 1 or x.shape[0] != 4:
+        return _mjx_normalize(x, axis=axis)
+    norm = jnp.sqrt((x[0] * x[0] + x[1] * x[1]) + (x[2] * x[2] + x[3] * x[3]))
+    unit = jnp.array([1.0, 0.0, 0.0, 0.0], x.dtype)
+    scaled = x * (1 / jnp.where(norm < mujoco.mjMINVAL, 1.0, norm))
+    return jnp.where(norm < mujoco.mjMINVAL, unit, jnp.where(jnp.abs(norm - 1) > mujoco.mjMINVAL, scaled, x))
+
+
+_mjx_math.normalize = _normalize_quaternions_as_c
 
 
 _active_worlds = []  # while _linesearch_of_active_worlds traces MJX's line search: whether the world is still solving

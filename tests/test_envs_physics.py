@@ -182,15 +182,78 @@ def test_line_search_while_loop_returns_what_mjx_scan_returns():
     assert solver._while_loop_scan is physics._line_search_loop
 
 
-def test_box_box_manifold_has_no_repeated_points():
-    """A tilted pad whose lowest corner or edge presses on a cube face: C MuJoCo finds 1 or 2 contacts, MJX's
-    face-clipping manifold repeated them to 4 active rows (a stiffer contact); with envs.physics the active
-    MJX contacts are C's in number, at C's depth within 2e-4 (the two colliders measure depth differently)
-    and at C's points (the midpoint between the surfaces) within 1e-4."""
-    for z, n_c in [(0.0375, 2), (0.039, 1), (0.040, 1)]:
+def _ordered(rows):
+    """Contact rows (dist, pos..., normal...) sorted by depth, then point, with rounding-level ties made equal."""
+    return np.array(sorted(rows, key=lambda r: tuple(np.round(r, 9))))
+
+
+def _random_box_pairs(rng, n: int, margin: float):
+    """C MuJoCo's contacts for n random poses of two boxes, a third each: nearly stacked and nearly aligned,
+    stacked and tilted up to about 30 degrees, anywhere in any orientation."""
+    xml = f"""<mujoco><worldbody>
+    <body><freejoint/><geom type="box" size=".02 .03 .015" margin="{margin}"/></body>
+    <body><freejoint/><geom type="box" size=".025 .02 .02"/></body>
+    </worldbody></mujoco>"""
+    m = mujoco.MjModel.from_xml_string(xml)
+    d = mujoco.MjData(m)
+
+    def quat(tilt):
+        if tilt is None:
+            q = rng.normal(size=4)
+            return q / np.linalg.norm(q)
+        axis = rng.normal(size=3)
+        angle = rng.normal() * tilt
+        q = np.r_[np.cos(angle / 2), np.sin(angle / 2) * axis / np.linalg.norm(axis)]
+        yaw = rng.choice([0.0, np.pi / 4, np.pi / 2, rng.uniform(0, 2 * np.pi)])
+        out = np.zeros(4)
+        mujoco.mju_mulQuat(out, np.r_[np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)], q)
+        return out
+    poses, contacts = [], []
+    for k in range(n):
+        kind = k % 3
+        d.qpos[:3] = [0, 0, 0.035] + rng.normal(size=3) * [0.005, 0.005, 0.003] if kind < 2 else rng.normal(size=3) * 0.03
+        d.qpos[3:7] = quat([0.03, 0.5, None][kind])
+        d.qpos[7:10] = 0
+        d.qpos[10:14] = quat(0.02 if kind == 0 else None)
+        mujoco.mj_forward(m, d)
+        poses.append((d.geom_xpos[0].copy(), d.geom_xmat[0].reshape(3, 3).copy(), m.geom_size[0].copy(),
+                      d.geom_xpos[1].copy(), d.geom_xmat[1].reshape(3, 3).copy(), m.geom_size[1].copy()))
+        contacts.append([(c.dist, *c.pos, *c.frame[:3]) for c in d.contact[:d.ncon]])
+    return [np.stack(x) for x in zip(*poses)], contacts
+
+
+def test_box_box_contacts_are_c_mujoco_s():
+    """envs.physics.box_box_c against C MuJoCo's mjc_BoxBox on 600 random box pairs with and without a
+    margin: the same contacts (0 to 8 of them: face clipping, edge-edge, the face preference rules), each at
+    C's depth, point and normal to 1e-12 in float64. MJX's own box_box keeps at most 4 and chooses edge
+    contacts differently, which changed stacked cubes' contact set in about half their steps (finding 49)."""
+    rng = np.random.default_rng(0)
+    seen = set()
+    with jax.enable_x64(True):
+        collide = jax.jit(jax.vmap(physics.box_box_c))
+        for margin in (0.0, 0.005):
+            poses, contacts = _random_box_pairs(rng, 300, margin)
+            dist, pos, normal = (np.asarray(x) for x in collide(*map(jnp.asarray, poses), jnp.full(300, margin)))
+            for k, c in enumerate(contacts):
+                used = dist[k] != 1.0
+                mine = [(dd, *p, *nn) for dd, p, nn in zip(dist[k][used], pos[k][used], normal[k][used])]
+                assert len(mine) == len(c), (margin, k, len(mine), len(c))
+                if c:
+                    np.testing.assert_allclose(_ordered(mine), _ordered(c), atol=1e-12, rtol=0)
+                seen.add(len(c))
+    assert seen == set(range(9)), seen  # every contact count C makes, 0 to 8, was compared
+
+
+def test_mjx_collision_driver_uses_c_mujoco_s_box_box():
+    """Through mjx.forward (envs.physics registers the collider): a tilted pad pressing a corner or an edge
+    into a cube face gives C's 1 or 2 contacts (MJX's own manifold repeated them to 4 active rows, a stiffer
+    contact), and a cube resting yawed on another C's 8, at C's depths and points."""
+    cases = [(".011 .004 .0185", "0.005 0.003 0.0375", "12 9 0", 2), (".011 .004 .0185", "0.005 0.003 0.039", "12 9 0", 1),
+             (".011 .004 .0185", "0.005 0.003 0.040", "12 9 0", 1), (".02 .02 .02", "0.003 0.002 0.0395", "0 0 20", 8)]
+    for size, pos, euler, n_c in cases:
         xml = f"""<mujoco><worldbody>
         <body><freejoint/><geom type="box" size=".02 .02 .02"/></body>
-        <body pos="0.005 0.003 {z}" euler="12 9 0"><freejoint/><geom type="box" size=".011 .004 .0185"/></body>
+        <body pos="{pos}" euler="{euler}"><freejoint/><geom type="box" size="{size}"/></body>
         </worldbody></mujoco>"""
         m = mujoco.MjModel.from_xml_string(xml)
         d = mujoco.MjData(m)
@@ -201,11 +264,43 @@ def test_box_box_manifold_has_no_repeated_points():
             dx = jax.jit(mjx.forward)(mx, mjx.make_data(mx))
             dist = np.asarray(dx._impl.contact.dist)
         on = dist < 0
-        assert on.sum() == n_c, (z, dist)
-        order, c_order = np.argsort(dist[on]), np.argsort([c.dist for c in d.contact[:d.ncon]])
-        np.testing.assert_allclose(dist[on][order], np.array([c.dist for c in d.contact[:d.ncon]])[c_order], atol=2e-4)
-        pos = np.asarray(dx._impl.contact.pos)[on][order]  # the midpoint between the surfaces, as C's
-        np.testing.assert_allclose(pos, np.array([c.pos for c in d.contact[:d.ncon]])[c_order], atol=1e-4)
+        assert on.sum() == n_c, (pos, dist)
+        mine = _ordered([(dd, *p) for dd, p in zip(dist[on], np.asarray(dx._impl.contact.pos)[on])])
+        np.testing.assert_allclose(mine, _ordered([(c.dist, *c.pos) for c in d.contact[:d.ncon]]), atol=1e-12, rtol=0)
+
+
+def test_plane_box_contacts_are_c_mujoco_s():
+    """Through mjx.forward: 400 random poses of a box on a floor, with and without a margin, give C MuJoCo's
+    plane-box contacts (every corner below the centre within the margin, the first 4 in C's corner order) at
+    C's depths and points. MJX's own plane_convex kept only corners within 1 mm of the deepest, so a cube
+    pressed tilted into the table lost contacts (finding 49)."""
+    rng = np.random.default_rng(1)
+    counts = set()
+    for margin in (0.0, 0.005):
+        xml = f"""<mujoco><worldbody><geom type="plane" size="1 1 .1"/>
+        <body><freejoint/><geom type="box" size=".02 .03 .015" margin="{margin}"/></body>
+        </worldbody></mujoco>"""
+        m = mujoco.MjModel.from_xml_string(xml)
+        d = mujoco.MjData(m)
+        qpos, contacts = [], []
+        for k in range(200):
+            q = rng.normal(size=4) if k % 4 == 0 else np.r_[1.0, rng.normal(size=3) * 0.15]
+            d.qpos[:] = np.r_[rng.normal(size=2) * 0.1, 0.015 + rng.normal() * 0.01, q / np.linalg.norm(q)]
+            mujoco.mj_forward(m, d)
+            qpos.append(d.qpos.copy())
+            contacts.append([(c.dist, *c.pos) for c in d.contact[:d.ncon]])
+            counts.add(d.ncon)
+        with jax.enable_x64(True):
+            mx = mjx.put_model(m, impl='jax')
+            dx = jax.jit(jax.vmap(lambda q: mjx.forward(mx, mjx.make_data(mx).replace(qpos=q))))(jnp.asarray(np.stack(qpos)))
+            dist, pos = np.asarray(dx._impl.contact.dist), np.asarray(dx._impl.contact.pos)
+        for k, c in enumerate(contacts):
+            used = dist[k] <= margin  # C keeps corners at dist <= margin; unused slots hold 1
+            assert used.sum() == len(c), (margin, k, dist[k], c)
+            if c:
+                np.testing.assert_allclose(_ordered([(dd, *p) for dd, p in zip(dist[k][used], pos[k][used])]), _ordered(c),
+                                           atol=1e-12, rtol=0)
+    assert counts >= {0, 1, 2, 4}, counts
 
 
 def test_kinematics_has_barriers_between_tree_levels_and_mjx_values():

@@ -1,0 +1,128 @@
+"""One-step agreement along the plan oracle's own trajectories: OGBench's env against the MJX port.
+
+    python bench/oracle_one_step.py cube-double-play-singletask-task4-v0 --episodes 2 --seed 0 --json F
+
+`envs.parity`'s one-step agreement copies states reached by uniform random actions, which never press one cube onto
+another or hold a cube in the gripper for long. Here OGBench's env runs the plan oracle's episodes (the starts and
+noise of bench/paired_closed_loop.py with the same --seed), every state on the way is copied into the port
+(`state_from_arrays`) and stepped once with the action OGBench took there, and the port's next observation is
+compared with OGBench's. Per step: the largest cube-position error (metres) and the largest error of any observation
+entry. The steps where the error peaks say in which phase of the task (grasp, carry, release, one cube pressed on
+another) the two physics differ, which the closed-loop parting of paired_closed_loop.py cannot: there every
+difference compounds. CPU, float64 (impl='jax') or float32 (impl='warp').
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+import warnings
+
+import numpy as np
+from paired_closed_loop import cube_positions, run_ogbench
+
+from envs.manipspace import XYZ_CENTER, XYZ_SCALE
+
+
+def one_step_errors(port, states: list[dict], actions: list, next_obs: np.ndarray, batch: int,
+                    cube: np.ndarray) -> dict:
+    """Every state of one OGBench episode copied into the port and stepped once with OGBench's action there,
+    `batch` states per program: per step, the largest cube-position error (metres) and the largest error of any
+    observation entry against OGBench's next observation."""
+    import jax
+    import jax.numpy as jnp
+
+    from_arrays, step = jax.jit(jax.vmap(port.state_from_arrays)), jax.jit(jax.vmap(port.step))
+    dtype = jnp.zeros(()).dtype
+    obs = []
+    for g in range(0, len(states), batch):
+        chunk = states[g:g + batch]
+        pad = batch - len(chunk)  # one program size: the last group is padded with copies of its first state
+        arrays = {k: jnp.asarray(np.stack([c[k] for c in chunk] + [chunk[0][k]] * pad)) for k in chunk[0]}
+        acts = jnp.asarray(np.stack(actions[g:g + batch] + [actions[g]] * pad), dtype)
+        obs.append(np.asarray(step(from_arrays(arrays), acts).obs, np.float64)[:len(chunk)])
+    err = np.abs(np.concatenate(obs) - next_obs)
+    cube_err = np.linalg.norm(err[:, cube].reshape(len(err), -1, 3), axis=2).max(axis=1) / XYZ_SCALE
+    return {'cube_err_m': cube_err, 'obs_err': err.max(axis=1)}
+
+
+def phase_of(ob: np.ndarray, num_cubes: int) -> str:
+    """A coarse label of what the arm does to the cubes at an observation (OGBench's manipulation layout):
+    'stacked' when a cube rests on or is pressed onto another, else 'held' when the gripper is closed on
+    something, else 'free'."""
+    z = np.array([ob[19 + 9 * i + 2] / XYZ_SCALE + XYZ_CENTER[2] for i in range(num_cubes)])
+    xy = np.stack([ob[19 + 9 * i:21 + 9 * i] / XYZ_SCALE for i in range(num_cubes)])
+    for i in range(num_cubes):
+        for j in range(num_cubes):
+            if i != j and 0.03 < z[i] - z[j] < 0.05 and np.linalg.norm(xy[i] - xy[j]) < 0.04:  # 4-cm cubes
+                return 'stacked'
+    return 'held' if ob[18] > 0.5 else 'free'  # ob[18]: OGBench's gripper-contact feature
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument('env_id', help='a cube singletask id, e.g. cube-double-play-singletask-task4-v0')
+    p.add_argument('--episodes', type=int, default=4)
+    p.add_argument('--seed', type=int, default=0, help="as paired_closed_loop.py's --seed: the episodes' starts and noise")
+    p.add_argument('--noise', type=float, default=0.1, help="plan-oracle noise (OGBench's data collection: 0.1)")
+    p.add_argument('--impl', default='jax', choices=['jax', 'warp'])
+    p.add_argument('--batch', type=int, default=16, help='copied states per program')
+    p.add_argument('--json')
+    args = p.parse_args(argv)
+    warnings.filterwarnings('ignore')
+    import jax
+
+    from envs import model_edits, registry
+    from vgfm_mjx.evaluation import episode_seeds
+
+    task = registry.task_number(args.env_id)
+    if not args.env_id.startswith('cube-') or task is None:
+        raise SystemExit(f'{args.env_id}: give a cube singletask id with its task, e.g. cube-double-play-singletask-task4-v0')
+    with jax.enable_x64(args.impl == 'jax'):
+        port = registry.make(args.env_id, impl=args.impl)
+        port.size_for_batch(args.batch)
+        ref, cube = port.reference, cube_positions(port)
+        goals = port.task_goal_xyzs[task - 1:task]
+        seeds = episode_seeds([task - 1], args.episodes, eval_round=args.seed)[0]
+        rows, per_phase, t_cpu, t_mjx = [], {}, 0.0, 0.0
+        for s in seeds:
+            t0 = time.perf_counter()
+            ob, _ = ref.reset(seed=int(s))
+            success, length, trace, (states, actions) = run_ogbench(
+                ref, ob, goals, int(s), args.noise, args.seed, int(port.max_episode_steps), port.reference_arrays)
+            t1 = time.perf_counter()
+            err = one_step_errors(port, states, actions, trace[1:], args.batch, cube)
+            t_cpu, t_mjx = t_cpu + t1 - t0, t_mjx + time.perf_counter() - t1
+            phases = [phase_of(o, port.num_cubes) for o in trace[:-1]]
+            for ph, e in zip(phases, err['cube_err_m']):
+                per_phase.setdefault(ph, []).append(e)
+            ce = err['cube_err_m']
+            rows.append({'start_seed': int(s), 'cpu_success': success, 'cpu_length': length,
+                         'max_cube_err_m': float(ce.max()), 'max_cube_err_step': int(ce.argmax()),
+                         'max_cube_err_phase': phases[int(ce.argmax())],
+                         'cube_err_m': [float(x) for x in ce], 'obs_err': [float(x) for x in err['obs_err']],
+                         'phase': phases})
+    every = np.concatenate([r['cube_err_m'] for r in rows])
+    summary = {'episodes': len(rows), 'steps': len(every), 'median_cube_err_m': float(np.median(every)),
+               'p99_cube_err_m': float(np.quantile(every, 0.99)), 'max_cube_err_m': float(every.max()),
+               'by_phase': {ph: {'steps': len(v), 'median_cube_err_m': float(np.median(v)),
+                                 'p99_cube_err_m': float(np.quantile(v, 0.99)), 'max_cube_err_m': float(np.max(v))}
+                            for ph, v in sorted(per_phase.items())},
+               'seconds': {'cpu': round(t_cpu, 1), 'mjx': round(t_mjx, 1)}}
+    print(f"{'phase':>8} {'steps':>6} {'median m':>10} {'p99 m':>10} {'max m':>10}")
+    for ph, v in summary['by_phase'].items():
+        print(f"{ph:>8} {v['steps']:>6} {v['median_cube_err_m']:>10.2e} {v['p99_cube_err_m']:>10.2e} "
+              f"{v['max_cube_err_m']:>10.2e}")
+    print(json.dumps({k: v for k, v in summary.items() if k != 'by_phase'}))
+    if args.json:
+        with open(args.json, 'w') as f:
+            json.dump({'env_id': args.env_id, 'impl': args.impl, 'seed': args.seed, 'noise': args.noise,
+                       'device': str(jax.devices()[0].device_kind), 'mjx_model_edits': model_edits.recorded(args.impl),
+                       'summary': summary, 'episodes': rows}, f, indent=1)
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
