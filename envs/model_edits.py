@@ -21,12 +21,17 @@ EDITS = (CYLINDERS_TO_BOXES, GRIPPER_MESHES_OFF, GRIPPER_MESHES_TO_BOXES, GRIPPE
 GRIPPER_EDITS = (GRIPPER_MESHES_OFF, GRIPPER_MESHES_TO_BOXES, GRIPPER_MESHES_TO_SLAB_BOXES)  # one at most
 SLAB_CUTS = 48  # candidate cut planes per axis and part of a link's hull
 JAX_EDITS = (CYLINDERS_TO_BOXES, GRIPPER_MESHES_TO_SLAB_BOXES)  # what impl='jax' uses (envs.manipspace.MJX_MODEL_CHANGES)
+# Not model edits: the MJX-JAX pieces envs.physics replaces by C MuJoCo's rules since docs/parity.md finding 49
+# (box-box and plane-box contacts, quaternion normalisation). Recorded with the edits, so that closed loops run
+# with MJX's own colliders are not pooled with later ones (envs.parity_record) and show as an earlier model.
+JAX_C_RULES = ('c_box_box', 'c_plane_box', 'c_quaternion_normalize')
 
 
 def recorded(impl: str) -> list[str]:
     """The edits a manipulation port on `impl` uses now, as envs.parity records them (`mjx_model_edits`): the
-    JAX model's, or none for MuJoCo Warp, which collides OGBench's meshes and cylinders."""
-    return list(JAX_EDITS) if impl == 'jax' else []
+    JAX model's and envs.physics' C rules (JAX_C_RULES), or none for MuJoCo Warp, which collides OGBench's meshes
+    and cylinders with its own pipeline."""
+    return list(JAX_EDITS) + list(JAX_C_RULES) if impl == 'jax' else []
 
 
 def apply(m: mujoco.MjModel, edits=JAX_EDITS) -> mujoco.MjModel:
