@@ -10,6 +10,10 @@ compared with OGBench's. Per step: the largest cube-position error (metres) and 
 entry. The steps where the error peaks say in which phase of the task (grasp, carry, release, one cube pressed on
 another) the two physics differ, which the closed-loop parting of paired_closed_loop.py cannot: there every
 difference compounds. CPU, float64 (impl='jax') or float32 (impl='warp').
+
+The error splits in two: C MuJoCo on the port's edited model (`port.mj_model`: envs.model_edits), stepped from
+the same state with the control OGBench set, against OGBench (what the model edits change), and the port against
+that (what MJX changes; with impl='jax' its IK too, which sets the port's control). Both are reported per phase.
 """
 
 from __future__ import annotations
@@ -45,7 +49,29 @@ def one_step_errors(port, states: list[dict], actions: list, next_obs: np.ndarra
         obs.append(np.asarray(step(from_arrays(arrays), acts).obs, np.float64)[:len(chunk)])
     err = np.abs(np.concatenate(obs) - next_obs)
     cube_err = np.linalg.norm(err[:, cube].reshape(len(err), -1, 3), axis=2).max(axis=1) / XYZ_SCALE
-    return {'cube_err_m': cube_err, 'obs_err': err.max(axis=1)}
+    return {'cube_err_m': cube_err, 'obs_err': err.max(axis=1), 'obs': np.concatenate(obs)}
+
+
+def edited_c_cube_errors(port, states: list[dict], next_qpos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """C MuJoCo on the port's edited model, from every state of an OGBench episode with the control OGBench set
+    there, one control step: per step, the largest cube-position error (metres) against OGBench's next state, and
+    the cube positions it reached."""
+    import mujoco
+
+    m = port.mj_model
+    d = mujoco.MjData(m)
+    adr = np.concatenate([np.arange(a, a + 3) for a in port.cube_qpos])
+    reached = []
+    for s in states:
+        for k in ('qpos', 'qvel', 'act', 'qacc_warmstart'):
+            getattr(d, k)[:] = s[k]
+        d.ctrl[:] = s['step_ctrl']
+        d.mocap_pos[port.target_mocap] = s['goal_xyzs']
+        mujoco.mj_step(m, d, nstep=int(port.n_substeps))
+        reached.append(d.qpos[adr].copy())
+    reached = np.stack(reached)
+    err = np.linalg.norm((reached - next_qpos[:, adr]).reshape(len(reached), -1, 3), axis=2).max(axis=1)
+    return err, reached
 
 
 def phase_of(ob: np.ndarray, num_cubes: int) -> str:
@@ -92,29 +118,39 @@ def main(argv=None) -> int:
             ob, _ = ref.reset(seed=int(s))
             success, length, trace, (states, actions) = run_ogbench(
                 ref, ob, goals, int(s), args.noise, args.seed, int(port.max_episode_steps), port.reference_arrays)
+            next_qpos = np.stack([st['qpos'] for st in states[1:]] + [ref.unwrapped._data.qpos.copy()])
+            edit_err, edit_cubes = edited_c_cube_errors(port, states, next_qpos)
             t1 = time.perf_counter()
             err = one_step_errors(port, states, actions, trace[1:], args.batch, cube)
             t_cpu, t_mjx = t_cpu + t1 - t0, t_mjx + time.perf_counter() - t1
+            port_cubes = err['obs'][:, cube] / XYZ_SCALE + np.tile(XYZ_CENTER, port.num_cubes)
+            port_err = np.linalg.norm((port_cubes - edit_cubes).reshape(len(edit_cubes), -1, 3), axis=2).max(axis=1)
             phases = [phase_of(o, port.num_cubes) for o in trace[:-1]]
-            for ph, e in zip(phases, err['cube_err_m']):
-                per_phase.setdefault(ph, []).append(e)
+            for ph, e, ee, pe in zip(phases, err['cube_err_m'], edit_err, port_err):
+                for name, v in (('total', e), ('edits', ee), ('port', pe)):
+                    per_phase.setdefault(name, {}).setdefault(ph, []).append(v)
             ce = err['cube_err_m']
             rows.append({'start_seed': int(s), 'cpu_success': success, 'cpu_length': length,
                          'max_cube_err_m': float(ce.max()), 'max_cube_err_step': int(ce.argmax()),
                          'max_cube_err_phase': phases[int(ce.argmax())],
                          'cube_err_m': [float(x) for x in ce], 'obs_err': [float(x) for x in err['obs_err']],
-                         'phase': phases})
+                         'edited_c_cube_err_m': [float(x) for x in edit_err],
+                         'port_vs_edited_c_cube_err_m': [float(x) for x in port_err], 'phase': phases})
     every = np.concatenate([r['cube_err_m'] for r in rows])
-    summary = {'episodes': len(rows), 'steps': len(every), 'median_cube_err_m': float(np.median(every)),
-               'p99_cube_err_m': float(np.quantile(every, 0.99)), 'max_cube_err_m': float(every.max()),
-               'by_phase': {ph: {'steps': len(v), 'median_cube_err_m': float(np.median(v)),
-                                 'p99_cube_err_m': float(np.quantile(v, 0.99)), 'max_cube_err_m': float(np.max(v))}
-                            for ph, v in sorted(per_phase.items())},
+
+    def stats(v):
+        return {'steps': len(v), 'median_cube_err_m': float(np.median(v)), 'p99_cube_err_m': float(np.quantile(v, 0.99)),
+                'max_cube_err_m': float(np.max(v))}
+    # total: the port against OGBench; edits: C on the edited model against OGBench; port: the port against that
+    summary = {'episodes': len(rows), **stats(every),
+               'by_phase': {name: {ph: stats(v) for ph, v in sorted(d.items())} for name, d in per_phase.items()},
                'seconds': {'cpu': round(t_cpu, 1), 'mjx': round(t_mjx, 1)}}
-    print(f"{'phase':>8} {'steps':>6} {'median m':>10} {'p99 m':>10} {'max m':>10}")
-    for ph, v in summary['by_phase'].items():
-        print(f"{ph:>8} {v['steps']:>6} {v['median_cube_err_m']:>10.2e} {v['p99_cube_err_m']:>10.2e} "
-              f"{v['max_cube_err_m']:>10.2e}")
+    print(f"{'phase':>8} {'steps':>6}   median / p99 / max (m): {'port vs OGBench':<28} {'C edited vs OGBench':<28} "
+          f"{'port vs C edited'}")
+    for ph in summary['by_phase']['total']:
+        cells = [summary['by_phase'][name][ph] for name in ('total', 'edits', 'port')]
+        print(f"{ph:>8} {cells[0]['steps']:>6}   " + ' '.join(
+            f"{c['median_cube_err_m']:.1e} / {c['p99_cube_err_m']:.1e} / {c['max_cube_err_m']:.1e}  " for c in cells))
     print(json.dumps({k: v for k, v in summary.items() if k != 'by_phase'}))
     if args.json:
         with open(args.json, 'w') as f:

@@ -95,8 +95,8 @@ def perturbed_start(ref, port, eps: float, rng: np.random.Generator) -> np.ndarr
 
 def run_ogbench(ref, ob, goals, start_seed: int, noise: float, seed: int, max_steps: int, snapshot=None):
     """One OGBench episode from ref just reset with start_seed (its observation ob), with the oracle's noise
-    stream of that episode. With snapshot (the port's reference_arrays), also the state before every step and
-    the action taken there."""
+    stream of that episode. With snapshot (the port's reference_arrays), also the state before every step, with
+    the control OGBench's controller set in that step under 'step_ctrl', and the action taken there."""
     from envs.oracles import CubeOraclePolicy
 
     policy = CubeOraclePolicy(ref, goals, 1, noise=noise, seed=seed, episode_seeds=[[start_seed]])
@@ -107,6 +107,8 @@ def run_ogbench(ref, ob, goals, start_seed: int, noise: float, seed: int, max_st
             states.append(snapshot(ref))
             actions.append(np.asarray(action, np.float64))
         ob, _, terminated, truncated, info = ref.step(action)
+        if snapshot is not None:
+            states[-1]['step_ctrl'] = ref.unwrapped._data.ctrl.copy()
         trace.append(ob.copy())
         success = bool(info['success'])
         if terminated or truncated:
@@ -218,7 +220,7 @@ def main(argv=None) -> int:
     for e, s in enumerate(seeds):
         c_success, c_length, c_obs, _ = cpu[e]
         c_cubes, o_cubes = c_obs[:, cube], o_obs[e][:, cube]
-        start_err = float(np.abs(o_cubes[0] - c_cubes[0]).max() / XYZ_SCALE)
+        start_err = float(cube_distances(c_cubes[:1], o_cubes[:1]).max())  # metres, the farthest cube
         rows.append({'start_seed': int(s), 'cpu_success': c_success, 'cpu_length': c_length,
                      f'{other}_success': bool(o_success[e]), f'{other}_length': int(o_length[e]),
                      'start_cube_err_m': start_err, **parting(c_cubes, o_cubes)})

@@ -35,3 +35,33 @@ def test_episode_noise_depends_on_its_seeds_alone():
     np.testing.assert_array_equal(alone, beside[1])
     np.testing.assert_array_equal(alone, first_plans([7], draws_before=13)[0])
     assert beside[0].shape != alone.shape or np.abs(beside[0] - alone).max() > 1e-3
+
+
+def test_paired_closed_loop_measures_cube_distances_in_metres_and_ogbench_against_itself(tmp_path):
+    """bench/paired_closed_loop.py: observation traces hold cube positions x XYZ_SCALE, and its distances are
+    metres (a 2 mm offset from step 5 passes 0.1 mm and 1 mm there, never 1 cm; it read 2 cm before finding 49).
+    OGBench against itself from an unperturbed start gives the same episode; from a start 1e-4 m off, the
+    first step is already 0.1 mm apart by construction but not 1 mm."""
+    import json
+    import pathlib
+    import sys
+
+    sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / 'bench'))
+    import paired_closed_loop as pcl
+
+    from envs.manipspace import XYZ_SCALE
+    a = np.zeros((10, 6))
+    b = a.copy()
+    b[5:, 3] = 0.002 * XYZ_SCALE  # cube 1, x: 2 mm from step 5
+    out = pcl.parting(a, b)
+    assert (out['cube_apart_0.1mm_step'], out['cube_apart_1mm_step'], out['cube_apart_1cm_step']) == (5, 5, None)
+    assert out['cube_apart_1cm_first'] is None and abs(out['max_cube_apart_m'] - 0.002) < 1e-12
+    for eps, expect in ((0.0, None), (1e-4 * 1.01, 0)):
+        f = tmp_path / f'p{eps}.json'
+        assert pcl.main(['cube-single-play-singletask-task1-v0', '--against', 'ogbench', '--perturb', str(eps),
+                         '--episodes', '1', '--json', str(f)]) == 0
+        row = json.loads(f.read_text())['episodes'][0]
+        assert row['cube_apart_0.1mm_step'] == expect, row
+        assert abs(row['start_cube_err_m'] - eps) < 1e-9 if eps else row['start_cube_err_m'] == 0.0
+        if not eps:
+            assert row['cpu_length'] == row['perturbed_length'] and row['max_cube_apart_m'] == 0.0
