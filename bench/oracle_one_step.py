@@ -25,7 +25,7 @@ import time
 import warnings
 
 import numpy as np
-from paired_closed_loop import cube_positions, run_ogbench
+from paired_closed_loop import cube_port, cube_positions, episode_arguments, run_ogbench
 
 from envs.manipspace import XYZ_CENTER, XYZ_SCALE
 
@@ -89,26 +89,18 @@ def phase_of(ob: np.ndarray, num_cubes: int) -> str:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument('env_id', help='a cube singletask id, e.g. cube-double-play-singletask-task4-v0')
-    p.add_argument('--episodes', type=int, default=4)
-    p.add_argument('--seed', type=int, default=0, help="as paired_closed_loop.py's --seed: the episodes' starts and noise")
-    p.add_argument('--noise', type=float, default=0.1, help="plan-oracle noise (OGBench's data collection: 0.1)")
-    p.add_argument('--impl', default='jax', choices=['jax', 'warp'])
+    episode_arguments(p, 4)
     p.add_argument('--batch', type=int, default=16, help='copied states per program')
     p.add_argument('--json')
     args = p.parse_args(argv)
     warnings.filterwarnings('ignore')
     import jax
 
-    from envs import model_edits, registry
+    from envs import model_edits
     from vgfm_mjx.evaluation import episode_seeds
 
-    task = registry.task_number(args.env_id)
-    if not args.env_id.startswith('cube-') or task is None:
-        raise SystemExit(f'{args.env_id}: give a cube singletask id with its task, e.g. cube-double-play-singletask-task4-v0')
     with jax.enable_x64(args.impl == 'jax'):
-        port = registry.make(args.env_id, impl=args.impl)
-        port.size_for_batch(args.batch)
+        port, task = cube_port(args.env_id, args.impl, args.batch)
         ref, cube = port.reference, cube_positions(port)
         goals = port.task_goal_xyzs[task - 1:task]
         seeds = episode_seeds([task - 1], args.episodes, eval_round=args.seed)[0]

@@ -47,6 +47,19 @@ def cube_positions(port) -> np.ndarray:
                            for i in range(port.num_cubes)])
 
 
+def cube_port(env_id: str, impl: str, batch: int):
+    """The MJX port of a cube singletask id and its task number (an id without its task, or another family,
+    stops with a message); call it inside the precision context the port runs in."""
+    from envs import registry
+
+    task = registry.task_number(env_id)
+    if not env_id.startswith('cube-') or task is None:
+        raise SystemExit(f'{env_id}: give a cube singletask id with its task, e.g. cube-double-play-singletask-task4-v0')
+    port = registry.make(env_id, impl=impl)
+    port.size_for_batch(batch)
+    return port, task
+
+
 def mcnemar_p(b: int, c: int) -> float:
     """Exact two-sided McNemar p: b and c discordant pairs, each 1/2 likely under no difference."""
     n = b + c
@@ -150,13 +163,18 @@ def run_port(port, starts: dict, goals, start_seeds, noise: float, seed: int, ma
     return success, length, [np.stack(c) for c in traces]
 
 
-def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument('env_id', help='a cube singletask id, e.g. cube-single-play-singletask-task4-v0')
-    p.add_argument('--episodes', type=int, default=48)
+def episode_arguments(p: argparse.ArgumentParser, episodes: int) -> None:
+    """The arguments that choose the oracle's episodes and the port (shared with oracle_one_step.py)."""
+    p.add_argument('env_id', help='a cube singletask id, e.g. cube-double-play-singletask-task4-v0')
+    p.add_argument('--episodes', type=int, default=episodes)
     p.add_argument('--seed', type=int, default=0, help="as envs.parity's --seed: the episodes' start and noise seeds")
     p.add_argument('--noise', type=float, default=0.1, help="plan-oracle noise (OGBench's data collection: 0.1)")
     p.add_argument('--impl', default='jax', choices=['jax', 'warp'])
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    episode_arguments(p, 48)
     p.add_argument('--against', default='mjx', choices=['mjx', 'ogbench'],
                    help="the second side: the MJX port, or OGBench's env again from a perturbed start (--perturb)")
     p.add_argument('--perturb', type=float, metavar='EPS',
@@ -179,15 +197,11 @@ def main(argv=None) -> int:
     warnings.filterwarnings('ignore')
     import jax
 
-    from envs import model_edits, registry
+    from envs import model_edits
     from vgfm_mjx.evaluation import episode_seeds
 
-    task = registry.task_number(args.env_id)
-    if not args.env_id.startswith('cube-') or task is None:
-        raise SystemExit(f'{args.env_id}: give a cube singletask id with its task, e.g. cube-single-play-singletask-task4-v0')
     with jax.enable_x64(args.impl == 'jax'):
-        port = registry.make(args.env_id, impl=args.impl)
-        port.size_for_batch(args.batch)
+        port, task = cube_port(args.env_id, args.impl, args.batch)
         ref = port.reference
         goals = port.task_goal_xyzs[task - 1:task]
         seeds = episode_seeds([task - 1], args.episodes, eval_round=args.seed)[0]
