@@ -20,7 +20,7 @@ J_c^T H_c J_c for every cone, with gathers and one einsum per cone size.
 
 Box-box contacts are C MuJoCo's (`box_box_c`, mjc_BoxBox's rules in JAX: up to 8 face-clipping points or one
 edge-edge point, C's face preference; MJX's own keeps at most 4 and picks edges differently, which gave stacked
-cubes another contact set in about half their steps, docs/parity.md finding 49); so are plane-box contacts
+cubes another contact set in 328 of 865 states, docs/parity.md finding 49); so are plane-box contacts
 (`plane_box_c`: every corner below the centre within the margin, where MJX's kept only corners within 1 mm of the
 deepest), and quaternions are normalised by C's rule (`_normalize_quaternions_as_c`), without which a cube resting
 exactly on the table touched it in MJX and not in C. MJX's face-clipping manifold,
@@ -317,7 +317,7 @@ def box_box_c(pos1, mat1, size1, pos2, mat2, size2, margin):
     are within 8 degrees and 5% of depth. An edge win gives one contact (closest points of the two edges);
     a face win clips the other box's most opposed face to the reference face and keeps every corner within
     the margin: up to 8 contacts where MJX's own box_box keeps 4 (or 1 for edges), so stacked cubes got a
-    different contact set in about half their steps (docs/parity.md, finding 49)."""
+    different contact set in 328 of 865 states (docs/parity.md, finding 49)."""
     eps = _BOXBOX_EPS['float64' if pos1.dtype == jnp.float64 else 'float32']
     rot = mat1.T @ mat2  # columns: box 2's axes in box 1's frame
     rotabs = jnp.abs(rot)

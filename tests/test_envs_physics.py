@@ -226,7 +226,7 @@ def test_box_box_contacts_are_c_mujoco_s():
     """envs.physics.box_box_c against C MuJoCo's mjc_BoxBox on 600 random box pairs with and without a
     margin: the same contacts (0 to 8 of them: face clipping, edge-edge, the face preference rules), each at
     C's depth, point and normal to 1e-12 in float64. MJX's own box_box keeps at most 4 and chooses edge
-    contacts differently, which changed stacked cubes' contact set in about half their steps (finding 49)."""
+    contacts differently, which changed stacked cubes' contact set in 328 of 865 states (finding 49)."""
     rng = np.random.default_rng(0)
     seen = set()
     with jax.enable_x64(True):
