@@ -130,6 +130,11 @@ def _plane_capsule(plane, cap):
 _mjx_collision_driver._COLLISION_FUNC[(mjx.GeomType.PLANE, mjx.GeomType.CAPSULE)] = _plane_capsule
 
 
+def _pair_margin(m, g1, g2):
+    """The collision driver's includemargin for geoms without an explicit <pair>: the sum of their margins."""
+    return m.geom_margin[g1] + m.geom_margin[g2]
+
+
 def _within_margin(inner, ncon: int):
     """A sphere/capsule-box collider that also reports contacts within the pair's margin, as C MuJoCo does.
 
@@ -145,7 +150,7 @@ def _within_margin(inner, ncon: int):
 
     def collide(m, d, key, geom):
         g1, g2 = geom.T
-        margin = m.geom_margin[g1] + m.geom_margin[g2]  # the driver's includemargin for non-<pair> geoms
+        margin = _pair_margin(m, g1, g2)
         prim = _GeomInfo(d.geom_xpos[g1], d.geom_xmat[g1], m.geom_size[g1].at[:, 0].add(margin))
         box = _mjx_mesh.box(_GeomInfo(d.geom_xpos[g2], d.geom_xmat[g2], m.geom_size[g2]))
         box_axes = jax.tree_util.tree_map(lambda x: None, box).replace(pos=0, mat=0, size=0, face=0, vert=0)
@@ -222,21 +227,22 @@ def _clip_half_plane(poly, n, coord: int, sign: float, limit):
     return out, jnp.minimum(keep.sum(), k)
 
 
-def _box_box_face(code: int, rot, pos21, pos12, mat1, pos1, size1, mat2, pos2, size2, margin, dup_eps):
-    """Contacts of the face case with face `code` (0-2: a face of box 1, 3-5: of box 2) as the reference:
-    the incident box's most opposed face clipped to the reference face, corners within the margin kept."""
+def _box_box_face(code, rot, pos21, pos12, mat1, pos1, size1, mat2, pos2, size2, margin, dup_eps):
+    """Contacts of the face case with face `code` (0-2: a face of box 1, 3-5: of box 2; traced, so only the
+    winning face is computed) as the reference: the incident box's most opposed face clipped to the reference
+    face, corners within the margin kept."""
     ref1 = code < 3
     a = code % 3
-    sizeref, sizeinc = (size1, size2) if ref1 else (size2, size1)
-    posref, matref = (pos1, mat1) if ref1 else (pos2, mat2)
-    posoi = pos21 if ref1 else pos12
-    rinc = rot if ref1 else rot.T  # rinc[r, c]: component r of incident axis c, in the reference frame
+    sizeref, sizeinc = jnp.where(ref1, size1, size2), jnp.where(ref1, size2, size1)
+    posref, matref = jnp.where(ref1, pos1, pos2), jnp.where(ref1, mat1, mat2)
+    posoi = jnp.where(ref1, pos21, pos12)
+    rinc = jnp.where(ref1, rot, rot.T)  # rinc[r, c]: component r of incident axis c, in the reference frame
     sgn = jnp.where(posoi[a] >= 0, 1.0, -1.0)
     binc = jnp.argmax(jnp.abs(rinc[a]))  # the first of equal ones, as C's strict comparison
     tinc = jnp.where(sgn * rinc[a, binc] > 0, -1.0, 1.0)
     bu, bv = (binc + 1) % 3, (binc + 2) % 3
     ax, ay = (a + 1) % 3, (a + 2) % 3
-    rows = jnp.array([ax, ay, a])
+    rows = jnp.stack([ax, ay, a])
     cx = posoi[rows] + tinc * sizeinc[binc] * rinc[rows, binc]
     du, dv = sizeinc[bu] * rinc[rows, bu], sizeinc[bv] * rinc[rows, bv]
     cx = cx.at[2].set(sgn * cx[2] - sizeref[a])
@@ -257,7 +263,7 @@ def _box_box_face(code: int, rot, pos21, pos12, mat1, pos1, size1, mat2, pos2, s
         accepted = accepted.at[k].set(ok)
     order = jnp.argsort(~accepted, stable=True)  # accepted first, in their order
     poly, accepted = poly[order], accepted[order]
-    nsign = sgn if ref1 else -sgn
+    nsign = jnp.where(ref1, sgn, -sgn)
     normal = nsign * matref[:, a]
     posc = jnp.zeros((BOXBOX_MAXCON, 3), rot.dtype)
     posc = posc.at[:, ax].set(poly[:, 0]).at[:, ay].set(poly[:, 1]).at[:, a].set(sgn * (sizeref[a] + 0.5 * poly[:, 2]))
@@ -266,12 +272,11 @@ def _box_box_face(code: int, rot, pos21, pos12, mat1, pos1, size1, mat2, pos2, s
     return dist, pos, jnp.broadcast_to(normal, (BOXBOX_MAXCON, 3))
 
 
-def _box_box_edge(i: int, j: int, rot, pos21, mat1, pos1, size1, size2, sgn_eps):
-    """The contact of the edge case with box 1's axis i crossed with box 2's axis j: the midpoint of the
+def _box_box_edge(i, j, axis, rot, pos21, mat1, pos1, size1, size2, sgn_eps):
+    """The contact of the edge case with box 1's axis i crossed with box 2's axis j (traced, so only the
+    winning pair is computed; `axis` is their unit cross product in box 1's frame): the midpoint of the
     closest points of the two supporting edges, its depth along the axis."""
     i1, i2, j1, j2 = (i + 1) % 3, (i + 2) % 3, (j + 1) % 3, (j + 2) % 3
-    axis = jnp.zeros(3, rot.dtype).at[i1].set(-rot[i2, j]).at[i2].set(rot[i1, j])
-    axis = axis / jnp.maximum(jnp.linalg.norm(axis), mujoco.mjMINVAL)
     axis = jnp.where(axis @ pos21 < 0, -axis, axis)  # from box 1 towards box 2
     a2 = rot.T @ axis
     # a near-zero component leaves the supporting edge ambiguous: try both signs (one per box at most)
@@ -353,24 +358,20 @@ def box_box_c(pos1, mat1, size1, pos2, mat2, size2, margin):
     to_face = (code >= 6) & (face_dot > 0.99) & (sep_best < sep_face + 0.05 * jnp.abs(sep_face) + mujoco.mjMINVAL)
     code = jnp.where(to_face, code_face, code)
 
-    faces = [_box_box_face(c, rot, pos21, pos12, mat1, pos1, size1, mat2, pos2, size2, margin, eps['dup'])
-             for c in range(6)]
-    edges = [_box_box_edge(i, j, rot, pos21, mat1, pos1, size1, size2, eps['sgn']) for i in range(3) for j in range(3)]
-    edge_dist = jnp.stack([e[0] for e in edges])[jnp.maximum(code - 6, 0)]
-    edge_contact = (
-        jnp.full(BOXBOX_MAXCON, 1.0, rot.dtype).at[0].set(jnp.where(edge_dist > septol, 1.0, edge_dist)),
-        jnp.broadcast_to(jnp.stack([e[1] for e in edges])[jnp.maximum(code - 6, 0)], (BOXBOX_MAXCON, 3)),
-        jnp.broadcast_to(jnp.stack([e[2] for e in edges])[jnp.maximum(code - 6, 0)], (BOXBOX_MAXCON, 3)))
-    face_contact = tuple(jnp.stack([f[k] for f in faces])[jnp.minimum(code, 5)] for k in range(3))
-    dist, pos, normal = (jnp.where((code >= 6).reshape((-1,) + (1,) * (f.ndim - 1)), e, f)
-                         for e, f in zip(edge_contact, face_contact))
+    face = _box_box_face(jnp.minimum(code, 5), rot, pos21, pos12, mat1, pos1, size1, mat2, pos2, size2, margin,
+                         eps['dup'])
+    edge_dist, edge_pos, edge_normal = _box_box_edge(jnp.maximum(ei, 0), ej, e_axis, rot, pos21, mat1, pos1, size1,
+                                                     size2, eps['sgn'])
+    edge = (jnp.full(BOXBOX_MAXCON, 1.0, rot.dtype).at[0].set(jnp.where(edge_dist > septol, 1.0, edge_dist)),
+            jnp.broadcast_to(edge_pos, (BOXBOX_MAXCON, 3)), jnp.broadcast_to(edge_normal, (BOXBOX_MAXCON, 3)))
+    dist, pos, normal = (jnp.where(code >= 6, e, f) for e, f in zip(edge, face))
     return jnp.where(separated, 1.0, dist), pos, normal
 
 
 def _box_box_collider(m, d, key, geom):
     """box_box_c for every box pair of one collision-driver group, with the driver's margin."""
     g1, g2 = geom.T
-    margin = m.geom_margin[g1] + m.geom_margin[g2]  # the driver's includemargin for non-<pair> geoms
+    margin = _pair_margin(m, g1, g2)
     dist, pos, n = jax.vmap(box_box_c)(d.geom_xpos[g1], d.geom_xmat[g1], m.geom_size[g1],
                                        d.geom_xpos[g2], d.geom_xmat[g2], m.geom_size[g2], margin)
     frame = jax.vmap(jax.vmap(_mjx_math.make_frame))(n)
@@ -404,7 +405,7 @@ def plane_box_c(plane_pos, plane_mat, pos, mat, size, margin):
 def _plane_box_collider(m, d, key, geom):
     """plane_box_c for every plane-box pair of one collision-driver group, with the driver's margin."""
     g1, g2 = geom.T
-    margin = m.geom_margin[g1] + m.geom_margin[g2]  # the driver's includemargin for non-<pair> geoms
+    margin = _pair_margin(m, g1, g2)
     dist, pos = jax.vmap(plane_box_c)(d.geom_xpos[g1], d.geom_xmat[g1], d.geom_xpos[g2], d.geom_xmat[g2],
                                       m.geom_size[g2], margin)
     frame = jax.vmap(_mjx_math.make_frame)(d.geom_xmat[g1][:, :, 2])
