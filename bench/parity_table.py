@@ -14,10 +14,13 @@ def _jax_model(r: dict) -> str:
     """Which MJX-JAX manipulation model a run used: files from before docs/parity.md finding 31 have no
     'mjx_model_edits' and ran with the gripper's mesh links not colliding; 'gripper boxes' (one per link) is the
     model of findings 31-33, 'gripper slab boxes' (two per link) that of finding 34, with 'C box contacts' that of
-    finding 49."""
+    finding 49, 'gripper fitted slab boxes' (the fingertips' boxes fitted to the hull outside the pads) that of
+    finding 50."""
     if r.get('impl', 'jax') != 'jax' or not r['env_id'].startswith(('cube-', 'scene-')):
         return ''
     edits = r.get('mjx_model_edits', ['gripper_meshes_off'])
+    if 'gripper_meshes_to_fitted_slab_boxes' in edits:
+        return ', gripper fitted slab boxes' + (', C box contacts' if 'c_box_box' in edits else '')
     if 'gripper_meshes_to_slab_boxes' in edits:  # finding 49 added C MuJoCo's box contacts
         return ', gripper slab boxes' + (', C box contacts' if 'c_box_box' in edits else '')
     return ', gripper boxes' if 'gripper_meshes_to_boxes' in edits else ', gripper meshes off (before finding 31)'

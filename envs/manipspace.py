@@ -37,9 +37,10 @@ MJX_MODEL_CHANGES = {
         'window-handle discs',
         'the Robotiq 2F-85 mesh geoms (base_mount, base, drivers, couplers, spring links, followers) become two '
         'boxes each (the link\'s visual geom is the second) that contain the hull slab by slab, the fingertips\' '
-        'aligned with their pads, colliding only with what lies outside the robot (convex-mesh collisions '
+        '(four each) aligned with their pads, covering only the hull outside the pads and turned to follow its '
+        'taper, colliding only with what lies outside the robot (convex-mesh collisions '
         'dominate MJX cost; the pads are boxes already). Turning them off made cube-double task 4 easier than in '
-        'OGBench, and one bounding box per link failed scene tasks 4 and 5 (docs/parity.md findings 30, 31, 33, 34)',
+        'OGBench, and one bounding box per link failed scene tasks 4 and 5 (docs/parity.md findings 30, 31, 33, 34, 50)',
         'body pairs of fixtures (bodies that are static or move only on limited slide joints: scene\'s drawer, '
         'window and buttons) whose geoms cannot touch anywhere in their joint ranges (kept more than 1 cm apart '
         'over a grid of slide positions 2 cm past each limit) are excluded from collision detection: MJX-JAX has '

@@ -9,6 +9,7 @@ never touch, is MJX-only (C MuJoCo's broad phase never pairs them) and lives in 
 from __future__ import annotations
 
 import hashlib
+import itertools
 
 import mujoco
 import numpy as np
@@ -17,10 +18,15 @@ CYLINDERS_TO_BOXES = 'cylinders_to_boxes'
 GRIPPER_MESHES_OFF = 'gripper_meshes_off'
 GRIPPER_MESHES_TO_BOXES = 'gripper_meshes_to_boxes'
 GRIPPER_MESHES_TO_SLAB_BOXES = 'gripper_meshes_to_slab_boxes'
-EDITS = (CYLINDERS_TO_BOXES, GRIPPER_MESHES_OFF, GRIPPER_MESHES_TO_BOXES, GRIPPER_MESHES_TO_SLAB_BOXES)
-GRIPPER_EDITS = (GRIPPER_MESHES_OFF, GRIPPER_MESHES_TO_BOXES, GRIPPER_MESHES_TO_SLAB_BOXES)  # one at most
+GRIPPER_MESHES_TO_FITTED_SLAB_BOXES = 'gripper_meshes_to_fitted_slab_boxes'
+EDITS = (CYLINDERS_TO_BOXES, GRIPPER_MESHES_OFF, GRIPPER_MESHES_TO_BOXES, GRIPPER_MESHES_TO_SLAB_BOXES,
+         GRIPPER_MESHES_TO_FITTED_SLAB_BOXES)
+GRIPPER_EDITS = (GRIPPER_MESHES_OFF, GRIPPER_MESHES_TO_BOXES, GRIPPER_MESHES_TO_SLAB_BOXES,
+                 GRIPPER_MESHES_TO_FITTED_SLAB_BOXES)  # one at most
 SLAB_CUTS = 48  # candidate cut planes per axis and part of a link's hull
-JAX_EDITS = (CYLINDERS_TO_BOXES, GRIPPER_MESHES_TO_SLAB_BOXES)  # what impl='jax' uses (envs.manipspace.MJX_MODEL_CHANGES)
+TIP_CUTS = 24  # candidate cut planes along a fingertip
+TIP_TURNS = np.radians(np.arange(-40.0, 41.0, 2.0))  # candidate turns of a fingertip box about the pads' width axis
+JAX_EDITS = (CYLINDERS_TO_BOXES, GRIPPER_MESHES_TO_FITTED_SLAB_BOXES)  # impl='jax' (envs.manipspace.MJX_MODEL_CHANGES)
 # Not model edits: the MJX-JAX pieces envs.physics replaces by C MuJoCo's rules since docs/parity.md finding 49
 # (box-box and plane-box contacts, quaternion normalisation). Recorded with the edits, so that closed loops run
 # with MJX's own colliders are not pooled with later ones (envs.parity_record) and show as an earlier model.
@@ -56,6 +62,14 @@ def apply(m: mujoco.MjModel, edits=JAX_EDITS) -> mujoco.MjModel:
     (MJX renders nothing): each link's own one, and for a follower also its pads' two: two boxes per link, four
     per follower.
 
+    gripper_meshes_to_fitted_slab_boxes (what impl='jax' uses since finding 50): the same, except for the followers.
+    Their slab boxes reached up to 4.2 mm past the hull's tapered tip and touched cubes that OGBench's meshes do not
+    touch, mostly the lower cube of a stack as the pads slide down the upper one. Now a follower's boxes need to
+    cover only the part of its hull outside its pads (solid there anyway), each may turn about the pads' width
+    axis to follow the taper, and the cuts along the finger and the turns are chosen to make the largest reach past
+    hull and pads, over the pads' span and beyond the tip, smallest (fingertip_boxes). No box reaches past the
+    hull's front towards the grasp faces.
+
     gripper_meshes_off (impl='jax' before finding 31, kept for the ablation): those meshes stop colliding at all,
     which made cube-double task 4 far easier than in OGBench (finding 30)."""
     unknown = set(edits) - set(EDITS)
@@ -64,7 +78,7 @@ def apply(m: mujoco.MjModel, edits=JAX_EDITS) -> mujoco.MjModel:
     if len(set(edits) & set(GRIPPER_EDITS)) > 1:
         raise ValueError(f'at most one of {list(GRIPPER_EDITS)}, got {sorted(set(edits) & set(GRIPPER_EDITS))}')
     boxed = []
-    if GRIPPER_MESHES_TO_SLAB_BOXES in edits:
+    if GRIPPER_MESHES_TO_SLAB_BOXES in edits or GRIPPER_MESHES_TO_FITTED_SLAB_BOXES in edits:
         d = mujoco.MjData(m)
         mujoco.mj_kinematics(m, d)  # body poses, for the pads' frames and boxes on welded bodies (geom edits keep them)
         spare = _spare_geoms(m)
@@ -84,13 +98,18 @@ def apply(m: mujoco.MjModel, edits=JAX_EDITS) -> mujoco.MjModel:
             elif GRIPPER_MESHES_TO_BOXES in edits:
                 vert = mesh_vertices(m, m.geom_dataid[g])
                 boxed += _mesh_to_boxes(m, g, [g], [(vert.min(axis=0), vert.max(axis=0))], _geom_rotation(m, g))
-            elif GRIPPER_MESHES_TO_SLAB_BOXES in edits:
+            elif GRIPPER_MESHES_TO_SLAB_BOXES in edits or GRIPPER_MESHES_TO_FITTED_SLAB_BOXES in edits:
                 body = m.geom_bodyid[g]
                 targets = [g] + spare[body]
                 vert = hull_vertices(m, m.geom_dataid[g]) @ _geom_rotation(m, g).T + m.geom_pos[g]  # body frame
-                frames = _pad_frames(m, d, body) or [_geom_rotation(m, g), np.eye(3)]
-                boxes, frame = min(((hull_boxes(vert @ r, len(targets)), r) for r in frames),
-                                   key=lambda bf: sum(np.prod(hi - lo) for lo, hi in bf[0]))
+                pads = _pads(m, d, body)
+                if pads and GRIPPER_MESHES_TO_FITTED_SLAB_BOXES in edits:
+                    frame = pads[0][0]
+                    boxes = fingertip_boxes(vert @ frame, [(frame.T @ c, h) for _, c, h in pads], len(targets))
+                else:
+                    frames = [pads[0][0]] if pads else [_geom_rotation(m, g), np.eye(3)]
+                    boxes, frame = min(((hull_boxes(vert @ r, len(targets)), r) for r in frames),
+                                       key=lambda bf: sum(np.prod(hi - lo) for lo, hi in bf[0]))
                 spare[body] = targets[len(boxes):]
                 boxed += _mesh_to_boxes(m, g, targets[:len(boxes)], boxes, frame, body_poses=d)
     if boxed:
@@ -228,33 +247,158 @@ def _geom_rotation(m: mujoco.MjModel, g: int) -> np.ndarray:
     return r.reshape(3, 3)
 
 
-def _pad_frames(m: mujoco.MjModel, d: mujoco.MjData, body: int) -> list[np.ndarray]:
-    """The orientation, in `body`'s frame, of a pad box rigidly attached to it (the followers carry the pads), or
-    none. A follower boxed in its mesh's principal frame reaches about 5 mm past the pads' grasp faces and takes
-    the cube's contacts from them; aligned with the pads, its boxes reach no further than its hull (finding 34).
-    d holds the body poses (mj_kinematics)."""
+def _pads(m: mujoco.MjModel, d: mujoco.MjData, body: int) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """The pad boxes rigidly attached to `body` (the followers carry the pads), as (rotation, centre, half-sizes)
+    in body's frame; none for other links. A follower boxed in its mesh's principal frame reaches about 5 mm past
+    the pads' grasp faces and takes the cube's contacts from them; aligned with the pads (the first one's
+    rotation), its boxes reach no further than its hull (finding 34). d holds the body poses (mj_kinematics)."""
+    out = []
+    rot_body = d.xmat[body].reshape(3, 3)
     for h in range(m.ngeom):
         b = m.geom_bodyid[h]
         if (b != body and m.body_weldid[b] == m.body_weldid[body] and 'pad' in m.body(b).name
                 and m.geom_type[h] == mujoco.mjtGeom.mjGEOM_BOX and (m.geom_contype[h] or m.geom_conaffinity[h])):
-            return [d.xmat[body].reshape(3, 3).T @ d.geom_xmat[h].reshape(3, 3)]
-    return []
+            out.append((rot_body.T @ d.geom_xmat[h].reshape(3, 3), rot_body.T @ (d.geom_xpos[h] - d.xpos[body]),
+                        m.geom_size[h].copy()))
+    return out
+
+
+def fingertip_boxes(vert: np.ndarray, pads, n: int, cuts: int = TIP_CUTS, turns=TIP_TURNS):
+    """At most n boxes (lo, hi, rot) that together contain the convex hull of `vert` wherever the pads (centre,
+    half-sizes: boxes aligned with vert's axes) do not, each box given in coordinates x_r with x = rot @ x_r.
+
+    The pads' thinnest axis is their grasp normal, the hull's longer other axis the finger, the third the width.
+    The boxes are slabs along the finger; where the pads cover the hull's width, a slab keeps only the hull behind
+    the pads' back face, and every slab may turn about the width axis (`turns`). Of the cut planes along the finger
+    (`cuts` + 1 evenly spaced, and the pads' end) and turns, the ones chosen make the largest reach of a box corner
+    past hull and pads smallest, counting the corners level with the pads or beyond them towards the tip (where
+    the cubes touch a finger); then the least volume. No box reaches past the hull's front towards the grasp face.
+    Without pads that cover the hull's width along one span, plain slab boxes (hull_boxes)."""
+    vert = np.asarray(vert, np.float64)
+    pads = [(np.asarray(c, np.float64), np.asarray(h, np.float64)) for c, h in pads]
+    key = ('tip', hashlib.sha1(np.ascontiguousarray(vert).tobytes()).hexdigest(),
+           tuple(np.concatenate([np.r_[c, h] for c, h in pads]).round(12)), n, cuts, tuple(np.round(turns, 12)))
+    if key not in _BOX_CACHE:
+        _BOX_CACHE[key] = _fingertip_boxes(vert, pads, n, cuts, np.asarray(turns, np.float64))
+    return [(lo.copy(), hi.copy(), r.copy()) for lo, hi, r in _BOX_CACHE[key]]
+
+
+def _hull_edges(points: np.ndarray) -> np.ndarray:
+    """The edges (pairs of point indices) of the triangulated convex hull of `points` (every pair if flat)."""
+    from scipy.spatial import ConvexHull, QhullError
+
+    try:
+        tri = ConvexHull(points).simplices
+        pairs = np.concatenate([tri[:, [0, 1]], tri[:, [1, 2]], tri[:, [0, 2]]])
+    except QhullError:
+        pairs = np.array(list(itertools.combinations(range(len(points)), 2)))
+    return np.unique(np.sort(pairs, axis=1), axis=0)
+
+
+def _clip_hull(points: np.ndarray, axis: int, planes, edges=None) -> np.ndarray:
+    """The vertices of the convex hull of `points` cut to the half-spaces sign * (x[axis] - c) >= 0 for (c, sign)
+    in planes, all normal to one axis (a half-space or a slab): the points inside and the points where the hull's
+    edges (`edges`, else computed) cross the planes."""
+    edges = _hull_edges(points) if edges is None else edges
+    x = points[:, axis]
+    inside = np.all([sign * (x - c) >= 0 for c, sign in planes], axis=0)
+    out = [points[inside]]
+    for c, _ in planes:
+        i, j = edges[(x[edges[:, 0]] < c) != (x[edges[:, 1]] < c)].T
+        cross = points[i] + ((c - x[i]) / (x[j] - x[i]))[:, None] * (points[j] - points[i])
+        cross[:, axis] = c
+        keep = np.all([sign * (cross[:, axis] - c2) >= -1e-12 for c2, sign in planes], axis=0)
+        out.append(cross[keep])
+    return np.concatenate(out)
+
+
+def _fingertip_boxes(vert, pads, n, cuts, turns):
+    from scipy.spatial import ConvexHull
+
+    normal = int(np.argmin(pads[0][1]))  # the pads' grasp normal
+    finger = max((a for a in range(3) if a != normal), key=lambda a: np.ptp(vert[:, a]))
+    width = 3 - normal - finger
+    lo_p = np.array([c - h for c, h in pads])
+    hi_p = np.array([c + h for c, h in pads])
+    span = np.sort(np.stack([lo_p[:, finger], hi_p[:, finger]], axis=1), axis=0)
+    contiguous = all(span[k + 1, 0] <= span[k, 1] + 1e-9 for k in range(len(span) - 1))
+    covers = (lo_p[:, width].max() <= vert[:, width].min() and hi_p[:, width].min() >= vert[:, width].max()
+              and np.ptp(lo_p[:, normal]) < 1e-9 and np.ptp(hi_p[:, normal]) < 1e-9)
+    if n < 1 or not (contiguous and covers):
+        return [(lo, hi, np.eye(3)) for lo, hi in hull_boxes(vert, n)]
+    pad_lo, pad_hi = lo_p.min(axis=0), hi_p.max(axis=0)  # with the checks above, the pads' union is this box
+    side = 1.0 if vert[:, normal].mean() > (pad_lo[normal] + pad_hi[normal]) / 2 else -1.0  # the hull's side
+    back = pad_hi[normal] if side > 0 else pad_lo[normal]  # the pads' face towards the hull
+    front = (side * vert[:, normal]).min()  # the hull's front, towards the grasp face: no box goes past it
+    tip = 1.0 if (pad_lo[finger] + pad_hi[finger]) / 2 > vert[:, finger].mean() else -1.0  # the pads' end
+    start = pad_lo[finger] if tip > 0 else pad_hi[finger]  # where the pads' span begins, seen from the hull's other end
+    eq = ConvexHull(vert).equations  # n.x + b <= 0 inside
+    corners01 = np.array([[(i >> k) & 1 for k in range(3)] for i in range(8)], np.float64)
+    z = vert[:, finger]
+    planes = np.linspace(z.min(), z.max(), cuts + 1)[1:-1]
+    if z.min() < start < z.max():
+        planes = np.unique(np.r_[planes, start])
+    rots = np.tile(np.eye(3), (len(turns), 1, 1))
+    for r, a in zip(rots, turns):
+        r[np.ix_([finger, normal], [finger, normal])] = [[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]]
+
+    hull_edges = _hull_edges(vert)
+
+    def part(a, b):
+        p = _clip_hull(vert, finger, [(a, 1.0), (b, -1.0)], hull_edges)
+        if pad_lo[finger] - 1e-9 <= a and b <= pad_hi[finger] + 1e-9:  # level with the pads: only behind them
+            p = _clip_hull(p, normal, [(back, side)])
+        return p
+
+    def reach(corners):
+        past_hull = np.maximum((corners @ eq[:, :3].T + eq[:, 3]).max(axis=1), 0.0)  # a lower bound of the distance
+        past_pads = np.linalg.norm(np.maximum(0.0, np.maximum(pad_lo - corners, corners - pad_hi)), axis=1)
+        return np.minimum(past_hull, past_pads)
+
+    def best_box(a, b):
+        p = part(a, b)
+        q = np.einsum('nd,rde->rne', p, rots)  # the part in every turned frame: x_r = rot.T @ x
+        lo, hi = q.min(axis=1), q.max(axis=1)
+        corners = np.einsum('rkd,red->rke', lo[:, None] + corners01 * (hi - lo)[:, None], rots)  # back to x
+        allowed = (side * corners[..., normal]).min(axis=1) >= front - 1e-9
+        counted = tip * (corners[..., finger] - start) >= -1e-9
+        far = np.where(counted, reach(corners.reshape(-1, 3)).reshape(len(rots), 8), 0.0).max(axis=1)
+        volume = np.prod(hi - lo, axis=1)
+        k = min(np.flatnonzero(allowed), key=lambda i: (far[i], volume[i]))  # the unturned box is always allowed
+        return (float(far[k]), float(volume[k])), lo[k], hi[k], rots[k]
+
+    edges = np.r_[z.min(), planes, z.max()]
+    slabs = {}
+    best = None
+    for chosen in itertools.combinations(range(1, len(edges) - 1), min(n - 1, len(edges) - 2)):
+        idx = (0, *chosen, len(edges) - 1)
+        parts = []
+        for i, j in zip(idx[:-1], idx[1:]):
+            if (i, j) not in slabs:
+                slabs[i, j] = best_box(edges[i], edges[j])
+            parts.append(slabs[i, j])
+        score = (max(p[0][0] for p in parts), sum(p[0][1] for p in parts))
+        if best is None or score < best[0]:
+            best = (score, [(lo, hi, r) for _, lo, hi, r in parts])
+    return best[1]
 
 
 def _mesh_to_boxes(m: mujoco.MjModel, mesh_geom: int, targets: list[int], boxes, frame: np.ndarray,
                    body_poses: mujoco.MjData | None = None) -> list[int]:
     """Turn the geoms `targets` (the mesh geom first, then visual-only geoms of bodies welded to its own) into the
-    boxes (lo, hi), with the mesh geom's contact parameters. The boxes are given in coordinates x_f with
-    x = frame @ x_f: x in the mesh's body frame when `body_poses` (mj_kinematics data, to place targets on other
-    bodies) is given, else in the mesh geom's frame, whose rotation `frame` then is."""
-    if body_poses is None:
-        pos, quat = m.geom_pos[mesh_geom].copy(), m.geom_quat[mesh_geom].copy()  # the frame itself, exactly
-    else:
-        pos, quat = np.zeros(3), np.zeros(4)
-        mujoco.mju_mat2Quat(quat, np.asarray(frame, np.float64).ravel())
+    boxes (lo, hi) or (lo, hi, rot), with the mesh geom's contact parameters. A box is given in coordinates x_r
+    with x = frame @ rot @ x_r (rot = I for (lo, hi)): x in the mesh's body frame when `body_poses` (mj_kinematics
+    data, to place targets on other bodies) is given, else in the mesh geom's frame, whose rotation `frame` then is."""
     home = m.geom_bodyid[mesh_geom]
-    for g, (lo, hi) in zip(targets, boxes):
-        center, half = pos + frame @ ((lo + hi) / 2), (hi - lo) / 2  # box centre in the mesh body's frame
+    for g, box in zip(targets, boxes):
+        lo, hi = box[0], box[1]
+        rot = frame @ (box[2] if len(box) > 2 else np.eye(3))
+        if body_poses is None:
+            pos, quat = m.geom_pos[mesh_geom].copy(), m.geom_quat[mesh_geom].copy()  # the frame itself, exactly
+        else:
+            pos, quat = np.zeros(3), np.zeros(4)
+            mujoco.mju_mat2Quat(quat, np.asarray(rot, np.float64).ravel())
+        center, half = pos + rot @ ((lo + hi) / 2), (hi - lo) / 2  # box centre in the mesh body's frame
         if g != mesh_geom:
             for field in ('condim', 'priority', 'friction', 'solmix', 'solref', 'solimp', 'margin', 'gap', 'group'):
                 getattr(m, f'geom_{field}')[g] = getattr(m, f'geom_{field}')[mesh_geom]
@@ -267,7 +411,7 @@ def _mesh_to_boxes(m: mujoco.MjModel, mesh_geom: int, targets: list[int], boxes,
             d, own = body_poses, m.geom_bodyid[g]
             r_home, r_own = d.xmat[home].reshape(3, 3), d.xmat[own].reshape(3, 3)
             m.geom_pos[g] = r_own.T @ (d.xpos[home] + r_home @ center - d.xpos[own])
-            mujoco.mju_mat2Quat(m.geom_quat[g], (r_own.T @ r_home @ frame).ravel())
+            mujoco.mju_mat2Quat(m.geom_quat[g], (r_own.T @ r_home @ rot).ravel())
         m.geom_sameframe[g] = mujoco.mjtSameFrame.mjSAMEFRAME_NONE  # else kinematics ignores geom_pos
         m.geom_size[g] = half
         m.geom_rbound[g] = np.linalg.norm(half)

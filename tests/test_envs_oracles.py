@@ -65,3 +65,30 @@ def test_paired_closed_loop_measures_cube_distances_in_metres_and_ogbench_agains
         assert abs(row['start_cube_err_m'] - eps) < 1e-9 if eps else row['start_cube_err_m'] == 0.0
         if not eps:
             assert row['cpu_length'] == row['perturbed_length'] and row['max_cube_apart_m'] == 0.0
+
+
+def test_box_overreach_compares_the_same_states_in_both_models(tmp_path):
+    """bench/box_overreach.py: along one OGBench cube-double episode copied into both models, the pads (boxes in
+    both) touch the cubes in exactly the same states, and wherever a gripper box touches a cube that its link's mesh
+    does not touch in OGBench, the mesh is apart from that cube (a positive gap) while the box is in it (a negative
+    depth): the box reaches past the mesh (docs/parity.md finding 50)."""
+    import json
+    import pathlib
+    import sys
+
+    sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / 'bench'))
+    import box_overreach
+
+    f = tmp_path / 'o.json'
+    assert box_overreach.main(['cube-double-play-singletask-task4-v0', '--episodes', '1', '--json', str(f)]) == 0
+    out = json.loads(f.read_text())
+    assert sum(out['states_per_phase'].values()) == out['episodes'][0]['length']
+    held = out['touching']['held']
+    assert held['ogbench']['right_pad'] > 0
+    for ph in out['touching'].values():
+        for pad in ('left_pad', 'right_pad'):
+            assert ph['ogbench'].get(pad, 0) == ph['edited'].get(pad, 0), ph
+    extra = out['edited_only_contacts']
+    assert extra, 'the first episode of seed 0 presses a gripper box onto a cube (step 69)'
+    for e in extra:
+        assert e['box_depth_m'] <= 0 and e['ogbench_gap_m'] > 0, e

@@ -525,6 +525,65 @@ def test_gripper_slab_boxes_contain_the_hulls_collide_in_c_mujoco_and_stay_behin
         assert max(reach(h) for h in boxes[follower]) < max(reach(h) for h in pads)
 
 
+def test_fitted_fingertip_boxes_cover_the_hull_outside_the_pads_and_reach_less_past_it():
+    """gripper_meshes_to_fitted_slab_boxes (the JAX model since finding 50): each follower's four boxes contain
+    every point of its hull that its pads do not, no box reaches closer to the other finger than the hull does,
+    and over the pads' span and beyond the tip the boxes reach at most 1.5 mm past hull and pads, where the slab
+    boxes of finding 34 reached 4.2 mm (and touched cubes that OGBench's meshes do not)."""
+    from scipy.spatial import ConvexHull
+
+    from envs import model_edits
+
+    assert model_edits.GRIPPER_MESHES_TO_FITTED_SLAB_BOXES in model_edits.JAX_EDITS
+    env = ogbench.make_env_and_datasets('cube-single-play-singletask-task2-v0', env_only=True)
+    env.reset(seed=0)
+    pm = copy.deepcopy(env.unwrapped._model)
+    models = {e: model_edits.apply(copy.deepcopy(pm), (model_edits.CYLINDERS_TO_BOXES, e))
+              for e in (model_edits.GRIPPER_MESHES_TO_SLAB_BOXES, model_edits.GRIPPER_MESHES_TO_FITTED_SLAB_BOXES)}
+    rng = np.random.default_rng(0)
+    pd = mujoco.MjData(pm)
+    mujoco.mj_kinematics(pm, pd)
+    corners = np.array(np.meshgrid(*[(-1, 1)] * 3)).reshape(3, -1).T
+    for side in ('left', 'right'):
+        g = next(h for h in range(pm.ngeom) if pm.body(pm.geom_bodyid[h]).name == f'ur5e/robotiq/{side}_follower'
+                 and pm.geom_type[h] == mujoco.mjtGeom.mjGEOM_MESH and pm.geom_contype[h])
+        world = pd.geom_xpos[g] + model_edits.hull_vertices(pm, pm.geom_dataid[g]) @ pd.geom_xmat[g].reshape(3, 3).T
+        hull = ConvexHull(world)
+        points = np.einsum('nk,nkd->nd', rng.dirichlet(np.ones(4), 20000), world[rng.integers(0, len(world), (20000, 4))])
+        pads = [h for h in range(pm.ngeom) if pm.body(pm.geom_bodyid[h]).name == f'ur5e/robotiq/{side}_pad'
+                and pm.geom_contype[h]]
+
+        def local(x, h, d):
+            return (x - d.geom_xpos[h]) @ d.geom_xmat[h].reshape(3, 3)
+
+        in_pads = np.any([(np.abs(local(points, h, pd)) <= pm.geom_size[h]).all(axis=1) for h in pads], axis=0)
+        other = pd.xpos[pm.body(f'ur5e/robotiq/{"left" if side == "right" else "right"}_pad').id]
+        inward = (other - pd.xpos[pm.body(f'ur5e/robotiq/{side}_pad').id])
+        inward /= np.linalg.norm(inward)
+        along = pd.geom_xpos[pads[0]] - pd.geom_xpos[pads[1]]  # the finger: the two pads lie along it
+        along *= np.sign(along @ (pd.geom_xpos[pads].mean(axis=0) - world.mean(axis=0)))  # towards the tip
+        start = min(((pd.geom_xpos[h] + corners * pm.geom_size[h] @ pd.geom_xmat[h].reshape(3, 3).T) @ along).min()
+                    for h in pads)
+        worst = {}
+        for edit, m in models.items():
+            d = mujoco.MjData(m)
+            mujoco.mj_kinematics(m, d)
+            boxes = _gripper_link_boxes(m, pm.geom_bodyid[g])
+            assert len(boxes) == 4
+            inside = np.any([(np.abs(local(points, h, d)) <= m.geom_size[h] + 1e-7).all(axis=1) for h in boxes], axis=0)
+            covered = inside | in_pads if edit == model_edits.GRIPPER_MESHES_TO_FITTED_SLAB_BOXES else inside
+            assert covered.all(), (side, edit, (~covered).sum())
+            box_corners = np.concatenate([d.geom_xpos[h] + (corners * m.geom_size[h]) @ d.geom_xmat[h].reshape(3, 3).T
+                                          for h in boxes])
+            assert (box_corners @ inward).max() <= (world @ inward).max() + 1e-7, (side, edit)
+            near_tip = box_corners[box_corners @ along >= start - 1e-9]
+            past_hull = np.maximum((near_tip @ hull.equations[:, :3].T + hull.equations[:, 3]).max(axis=1), 0)
+            past_pads = np.min([np.linalg.norm(np.maximum(np.abs(local(near_tip, h, pd)) - pm.geom_size[h], 0), axis=1)
+                                for h in pads], axis=0)
+            worst[edit] = np.minimum(past_hull, past_pads).max()
+        assert worst[model_edits.GRIPPER_MESHES_TO_FITTED_SLAB_BOXES] < 1.5e-3 < 4e-3 < worst[model_edits.GRIPPER_MESHES_TO_SLAB_BOXES], worst
+
+
 def test_mjx_jax_cube_env_pairs_every_gripper_box_with_the_cube():
     """MJX pairs geoms by their bits, not by a compile-time BVH: the port pairs every gripper box (both of each
     link) with the cube, and none with the robot."""
