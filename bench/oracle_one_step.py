@@ -91,8 +91,16 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     episode_arguments(p, 4)
     p.add_argument('--batch', type=int, default=16, help='copied states per program')
+    p.add_argument('--edits-only', action='store_true',
+                   help="only C MuJoCo on the port's edited model against OGBench (what the model edits change; "
+                        'no MJX, minutes instead of hours on a CPU)')
+    p.add_argument('--model-edits', nargs='+', metavar='EDIT',
+                   help='--edits-only: C MuJoCo on OGBench\'s model with these envs.model_edits instead of the port\'s '
+                        '(e.g. cylinders_to_boxes gripper_meshes_to_slab_boxes, the JAX model before finding 50)')
     p.add_argument('--json')
     args = p.parse_args(argv)
+    if args.model_edits and not args.edits_only:
+        p.error('--model-edits goes with --edits-only (the port itself keeps its own model)')
     warnings.filterwarnings('ignore')
     import jax
 
@@ -102,6 +110,10 @@ def main(argv=None) -> int:
     with jax.enable_x64(args.impl == 'jax'):
         port, task = cube_port(args.env_id, args.impl, args.batch)
         ref, cube = port.reference, cube_positions(port)
+        if args.model_edits:
+            import copy
+
+            port.mj_model = model_edits.apply(copy.deepcopy(ref.unwrapped._model), args.model_edits)
         goals = port.task_goal_xyzs[task - 1:task]
         seeds = episode_seeds([task - 1], args.episodes, eval_round=args.seed)[0]
         rows, per_phase, t_cpu, t_mjx = [], {}, 0.0, 0.0
@@ -113,22 +125,28 @@ def main(argv=None) -> int:
             next_qpos = np.stack([st['qpos'] for st in states[1:]] + [ref.unwrapped._data.qpos.copy()])
             edit_err, edit_cubes = edited_c_cube_errors(port, states, next_qpos)
             t1 = time.perf_counter()
+            phases = [phase_of(o, port.num_cubes) for o in trace[:-1]]
+            row = {'start_seed': int(s), 'cpu_success': success, 'cpu_length': length,
+                   'edited_c_cube_err_m': [float(x) for x in edit_err], 'phase': phases}
+            if args.edits_only:
+                t_cpu += t1 - t0
+                for ph, ee in zip(phases, edit_err):
+                    per_phase.setdefault('edits', {}).setdefault(ph, []).append(ee)
+                rows.append(row | {'max_cube_err_m': float(edit_err.max()), 'max_cube_err_step': int(edit_err.argmax())})
+                continue
             err = one_step_errors(port, states, actions, trace[1:], args.batch, cube)
             t_cpu, t_mjx = t_cpu + t1 - t0, t_mjx + time.perf_counter() - t1
             port_cubes = err['obs'][:, cube] / XYZ_SCALE + np.tile(XYZ_CENTER, port.num_cubes)
             port_err = np.linalg.norm((port_cubes - edit_cubes).reshape(len(edit_cubes), -1, 3), axis=2).max(axis=1)
-            phases = [phase_of(o, port.num_cubes) for o in trace[:-1]]
             for ph, e, ee, pe in zip(phases, err['cube_err_m'], edit_err, port_err):
                 for name, v in (('total', e), ('edits', ee), ('port', pe)):
                     per_phase.setdefault(name, {}).setdefault(ph, []).append(v)
             ce = err['cube_err_m']
-            rows.append({'start_seed': int(s), 'cpu_success': success, 'cpu_length': length,
-                         'max_cube_err_m': float(ce.max()), 'max_cube_err_step': int(ce.argmax()),
-                         'max_cube_err_phase': phases[int(ce.argmax())],
-                         'cube_err_m': [float(x) for x in ce], 'obs_err': [float(x) for x in err['obs_err']],
-                         'edited_c_cube_err_m': [float(x) for x in edit_err],
-                         'port_vs_edited_c_cube_err_m': [float(x) for x in port_err], 'phase': phases})
-    every = np.concatenate([r['cube_err_m'] for r in rows])
+            rows.append(row | {'max_cube_err_m': float(ce.max()), 'max_cube_err_step': int(ce.argmax()),
+                               'max_cube_err_phase': phases[int(ce.argmax())],
+                               'cube_err_m': [float(x) for x in ce], 'obs_err': [float(x) for x in err['obs_err']],
+                               'port_vs_edited_c_cube_err_m': [float(x) for x in port_err]})
+    every = np.concatenate([r['edited_c_cube_err_m' if args.edits_only else 'cube_err_m'] for r in rows])
 
     def stats(v):
         return {'steps': len(v), 'median_cube_err_m': float(np.median(v)), 'p99_cube_err_m': float(np.quantile(v, 0.99)),
@@ -137,10 +155,11 @@ def main(argv=None) -> int:
     summary = {'episodes': len(rows), **stats(every),
                'by_phase': {name: {ph: stats(v) for ph, v in sorted(d.items())} for name, d in per_phase.items()},
                'seconds': {'cpu': round(t_cpu, 1), 'mjx': round(t_mjx, 1)}}
-    print(f"{'phase':>8} {'steps':>6}   median / p99 / max (m): {'port vs OGBench':<28} {'C edited vs OGBench':<28} "
-          f"{'port vs C edited'}")
-    for ph in summary['by_phase']['total']:
-        cells = [summary['by_phase'][name][ph] for name in ('total', 'edits', 'port')]
+    print(f"{'phase':>8} {'steps':>6}   median / p99 / max (m): " + (f"{'C edited vs OGBench'}" if args.edits_only else
+          f"{'port vs OGBench':<28} {'C edited vs OGBench':<28} {'port vs C edited'}"))
+    names = ('edits',) if args.edits_only else ('total', 'edits', 'port')
+    for ph in summary['by_phase']['edits']:
+        cells = [summary['by_phase'][name][ph] for name in names]
         print(f"{ph:>8} {cells[0]['steps']:>6}   " + ' '.join(
             f"{c['median_cube_err_m']:.1e} / {c['p99_cube_err_m']:.1e} / {c['max_cube_err_m']:.1e}  " for c in cells))
     print(json.dumps({k: v for k, v in summary.items() if k != 'by_phase'}))
@@ -148,6 +167,7 @@ def main(argv=None) -> int:
         with open(args.json, 'w') as f:
             json.dump({'env_id': args.env_id, 'impl': args.impl, 'seed': args.seed, 'noise': args.noise,
                        'device': str(jax.devices()[0].device_kind), 'mjx_model_edits': model_edits.recorded(args.impl),
+                       'c_model_edits': args.model_edits or model_edits.recorded(args.impl),
                        'summary': summary, 'episodes': rows}, f, indent=1)
     return 0
 

@@ -92,3 +92,25 @@ def test_box_overreach_compares_the_same_states_in_both_models(tmp_path):
     assert extra, 'the first episode of seed 0 presses a gripper box onto a cube (step 69)'
     for e in extra:
         assert e['box_depth_m'] <= 0 and e['ogbench_gap_m'] > 0, e
+
+
+def test_oracle_one_step_edits_only_steps_c_mujoco_on_the_chosen_model(tmp_path):
+    """bench/oracle_one_step.py --edits-only: C MuJoCo on an edited model from every state of an OGBench episode.
+    Where no edited geom touches anything the step is OGBench's to the bit (the median step has no error); the
+    slab-box gripper of finding 34 moves the cubes differently where its boxes press on them (over 0.1 mm in a
+    step of the first cube-double task-4 episode)."""
+    import json
+    import pathlib
+    import sys
+
+    sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / 'bench'))
+    import oracle_one_step
+
+    f = tmp_path / 'e.json'
+    edits = ['cylinders_to_boxes', 'gripper_meshes_to_slab_boxes']
+    assert oracle_one_step.main(['cube-double-play-singletask-task4-v0', '--episodes', '1', '--edits-only',
+                                 '--model-edits', *edits, '--json', str(f)]) == 0
+    out = json.loads(f.read_text())
+    assert out['c_model_edits'] == edits and out['summary']['seconds']['mjx'] == 0.0
+    err = np.array(out['episodes'][0]['edited_c_cube_err_m'])
+    assert len(err) == out['episodes'][0]['cpu_length'] and np.median(err) == 0.0 and err.max() > 1e-4
