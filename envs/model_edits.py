@@ -54,7 +54,7 @@ def apply(m: mujoco.MjModel, edits=JAX_EDITS) -> mujoco.MjModel:
     meshes touch nothing of the robot (docs/parity.md finding 31). One contype bit that no geom uses does this:
     the boxes take it as their only contype (conaffinity 0), and their partners add it to their conaffinity.
 
-    gripper_meshes_to_slab_boxes (what impl='jax' uses since finding 34): the same, but each mesh becomes several
+    gripper_meshes_to_slab_boxes (impl='jax' from finding 34 to 49): the same, but each mesh becomes several
     boxes that together contain its hull and follow it more closely (hull_boxes: greedy cuts of the hull). The
     frame is the mesh's principal frame or its body's frame, whichever gives less volume, except for the
     followers (the fingertips), whose boxes are aligned with the pads they carry, so that they cannot reach past
