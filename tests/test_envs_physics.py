@@ -427,7 +427,10 @@ def test_model_edits_persist_across_ogbench_resets_and_match_prepare_model():
     for g in boxed:  # every hull vertex, placed by OGBench's model, lies in a box of its link, placed by the edited one
         world = pd.geom_xpos[g] + model_edits.hull_vertices(pm, pm.geom_dataid[g]) @ pd.geom_xmat[g].reshape(3, 3).T
         inside = np.zeros(len(world), bool)
-        for h in _gripper_link_boxes(m, m.geom_bodyid[g]):
+        name = pm.body(pm.geom_bodyid[g]).name
+        pads = [h for h in range(pm.ngeom) if 'follower' in name and pm.geom_contype[h]
+                and pm.body(pm.geom_bodyid[h]).name == name.replace('follower', 'pad')]
+        for h in _gripper_link_boxes(m, m.geom_bodyid[g]) + pads:  # a fingertip's boxes leave out its pads (finding 50)
             local = (world - d.geom_xpos[h]) @ d.geom_xmat[h].reshape(3, 3)
             inside |= (np.abs(local) <= m.geom_size[h] + 1e-7).all(axis=1)
         assert inside.all(), pm.body(pm.geom_bodyid[g]).name
