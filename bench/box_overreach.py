@@ -1,5 +1,6 @@
-"""Where the JAX model's gripper boxes reach past OGBench's meshes: the robot parts that touch the cubes along the plan
-edited one (envs.model_edits), both in C MuJoCo from the same states.
+"""Where the JAX model's gripper boxes reach past OGBench's meshes: the robot parts that touch the cubes along the
+plan oracle's episodes, in OGBench's model and in the port's edited one (envs.model_edits), both in C MuJoCo from
+the same states.
 
     python bench/box_overreach.py cube-double-play-singletask-task4-v0 --episodes 4 --seed 0 --json F
 
@@ -7,8 +8,9 @@ OGBench's env runs the oracle's episodes (the starts and noise of bench/paired_c
 Every state on the way is copied into OGBench's model and into the port's `mj_model` (the JAX model: the gripper
 meshes as boxes), and C MuJoCo's collision (mj_forward) lists the contacts in each. Per phase of the task (free,
 held, stacked: oracle_one_step.phase_of), the number of states in which each robot body touches a cube, in each
-model. Where a box touches a cube in a state in which OGBench's geom on the same body does not, the box's depth and
-the gap between OGBench's mesh and that cube (mj_geomDistance) say by how much the box reaches past the mesh.
+model. Where a box touches a cube in a state in which no mesh of the same rigid link touches that cube in OGBench,
+the box's depth and the gap between OGBench's mesh and that cube (mj_geomDistance) say by how much the box reaches
+past the mesh (the pads, boxes in both models, are left out of this comparison).
 The edits change nothing else, so these states are where the JAX model's physics can differ from OGBench's
 (docs/parity.md, finding 50). CPU only, no MJX.
 """
