@@ -11,8 +11,9 @@ held, stacked: oracle_one_step.phase_of), the number of states in which each rob
 model. Where a box touches a cube in a state in which no mesh of the same rigid link touches that cube in OGBench,
 the box's depth and the gap between OGBench's mesh and that cube (mj_geomDistance) say by how much the box reaches
 past the mesh (the pads, boxes in both models, are left out of this comparison).
-The edits change nothing else, so these states are where the JAX model's physics can differ from OGBench's
-(docs/parity.md, finding 50). CPU only, no MJX.
+The edits change only geoms (the gripper meshes, and the wrist's cylinder, which is compared the same way), so
+these states are where C MuJoCo on the edited model can move the cubes differently from OGBench (docs/parity.md,
+finding 50). CPU only, no MJX.
 """
 
 from __future__ import annotations
