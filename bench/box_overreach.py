@@ -61,15 +61,14 @@ def main(argv=None) -> int:
     ref = port.reference
     goals = port.task_goal_xyzs[task - 1:task]
     seeds = episode_seeds([task - 1], args.episodes, eval_round=args.seed)[0]
-    models = {'ogbench': ref.unwrapped._model, 'edited': port.mj_model}
+    mo, me = ref.unwrapped._model, port.mj_model
+    models = {'ogbench': mo, 'edited': me}
     data = {k: mujoco.MjData(m) for k, m in models.items()}
-    cube_bodies = {b for b in range(models['ogbench'].nbody) if models['ogbench'].body(b).name.startswith('object_')}
-    mo = models['ogbench']
-    me = models['edited']
+    cube_bodies = {b for b in range(mo.nbody) if mo.body(b).name.startswith('object_')}
     # the geoms the edits changed (meshes and visual geoms that became boxes), grouped by the rigid link they move with
-    changed = [g for g in range(mo.ngeom) if (mo.geom_type[g], mo.geom_contype[g], mo.geom_conaffinity[g])
+    changed = {g for g in range(mo.ngeom) if (mo.geom_type[g], mo.geom_contype[g], mo.geom_conaffinity[g])
                != (me.geom_type[g], me.geom_contype[g], me.geom_conaffinity[g]) or not np.array_equal(
-                   mo.geom_size[g], me.geom_size[g])]
+                   mo.geom_size[g], me.geom_size[g])}
     meshes_of = {}  # link -> OGBench's colliding meshes on it (what the boxes there stand in for)
     for g in changed:
         if mo.geom_contype[g] or mo.geom_conaffinity[g]:
