@@ -97,10 +97,13 @@ def main(argv=None) -> int:
     p.add_argument('--model-edits', nargs='+', metavar='EDIT',
                    help='--edits-only: C MuJoCo on OGBench\'s model with these envs.model_edits instead of the port\'s '
                         '(e.g. cylinders_to_boxes gripper_meshes_to_slab_boxes, the JAX model before finding 50)')
+    p.add_argument('--keep-meshes', nargs='+', metavar='BODY', default=[],
+                   help="--edits-only: leave these gripper bodies' meshes as OGBench has them (e.g. base "
+                        "left_spring_link right_spring_link): which link's boxes make the difference")
     p.add_argument('--json')
     args = p.parse_args(argv)
-    if args.model_edits and not args.edits_only:
-        p.error('--model-edits goes with --edits-only (the port itself keeps its own model)')
+    if (args.model_edits or args.keep_meshes) and not args.edits_only:
+        p.error('--model-edits and --keep-meshes go with --edits-only (the port itself keeps its own model)')
     warnings.filterwarnings('ignore')
     import jax
 
@@ -110,10 +113,11 @@ def main(argv=None) -> int:
     with jax.enable_x64(args.impl == 'jax'):
         port, task = cube_port(args.env_id, args.impl, args.batch)
         ref, cube = port.reference, cube_positions(port)
-        if args.model_edits:
+        if args.model_edits or args.keep_meshes:
             import copy
 
-            port.mj_model = model_edits.apply(copy.deepcopy(ref.unwrapped._model), args.model_edits)
+            port.mj_model = model_edits.apply(copy.deepcopy(ref.unwrapped._model),
+                                              args.model_edits or model_edits.JAX_EDITS, args.keep_meshes)
         goals = port.task_goal_xyzs[task - 1:task]
         seeds = episode_seeds([task - 1], args.episodes, eval_round=args.seed)[0]
         rows, per_phase, t_cpu, t_mjx = [], {}, 0.0, 0.0
@@ -168,6 +172,7 @@ def main(argv=None) -> int:
             json.dump({'env_id': args.env_id, 'impl': args.impl, 'seed': args.seed, 'noise': args.noise,
                        'device': str(jax.devices()[0].device_kind), 'mjx_model_edits': model_edits.recorded(args.impl),
                        'c_model_edits': args.model_edits or model_edits.recorded(args.impl),
+                       'c_kept_meshes': args.keep_meshes,
                        'summary': summary, 'episodes': rows}, f, indent=1)
     return 0
 

@@ -40,8 +40,10 @@ def recorded(impl: str) -> list[str]:
     return list(JAX_EDITS) + list(JAX_C_RULES) if impl == 'jax' else []
 
 
-def apply(m: mujoco.MjModel, edits=JAX_EDITS) -> mujoco.MjModel:
-    """Edit m in place (and return it).
+def apply(m: mujoco.MjModel, edits=JAX_EDITS, keep_meshes=()) -> mujoco.MjModel:
+    """Edit m in place (and return it). `keep_meshes` names gripper bodies (e.g. 'base', 'left_spring_link') whose
+    meshes the gripper edits leave as OGBench has them: a diagnostic model for C MuJoCo only (MJX-JAX cannot
+    collide them), to tell which link's boxes move the cubes differently (bench/oracle_one_step.py --keep-meshes).
 
     cylinders_to_boxes: every colliding cylinder (r, half-length h) becomes a box of half-sizes (r, r, h) (MJX-JAX
     has no cylinder-mesh/cylinder-box collisions).
@@ -77,6 +79,11 @@ def apply(m: mujoco.MjModel, edits=JAX_EDITS) -> mujoco.MjModel:
         raise ValueError(f'unknown model edits {sorted(unknown)}; known: {list(EDITS)}')
     if len(set(edits) & set(GRIPPER_EDITS)) > 1:
         raise ValueError(f'at most one of {list(GRIPPER_EDITS)}, got {sorted(set(edits) & set(GRIPPER_EDITS))}')
+    meshed = {m.body(m.geom_bodyid[g]).name.split('/')[-1] for g in range(m.ngeom)
+              if m.geom_type[g] == mujoco.mjtGeom.mjGEOM_MESH and 'robotiq' in m.body(m.geom_bodyid[g]).name}
+    if set(keep_meshes) - meshed:
+        raise ValueError(f'keep_meshes {sorted(set(keep_meshes) - meshed)} are not gripper bodies with meshes; '
+                         f'those are {sorted(meshed)}')
     boxed = []
     if GRIPPER_MESHES_TO_SLAB_BOXES in edits or GRIPPER_MESHES_TO_FITTED_SLAB_BOXES in edits:
         d = mujoco.MjData(m)
@@ -91,7 +98,8 @@ def apply(m: mujoco.MjModel, edits=JAX_EDITS) -> mujoco.MjModel:
             m.geom_size[g] = (r, r, h)
             m.geom_rbound[g] = np.sqrt(2 * r * r + h * h)
             m.geom_aabb[g] = (0, 0, 0, r, r, h)
-        elif m.geom_type[g] == mujoco.mjtGeom.mjGEOM_MESH and 'robotiq' in m.body(m.geom_bodyid[g]).name:
+        elif (m.geom_type[g] == mujoco.mjtGeom.mjGEOM_MESH and 'robotiq' in m.body(m.geom_bodyid[g]).name
+              and m.body(m.geom_bodyid[g]).name.split('/')[-1] not in keep_meshes):
             if GRIPPER_MESHES_OFF in edits:
                 m.geom_contype[g] = 0
                 m.geom_conaffinity[g] = 0
