@@ -14,6 +14,8 @@ difference compounds. CPU, float64 (impl='jax') or float32 (impl='warp').
 The error splits in two: C MuJoCo on the port's edited model (`port.mj_model`: envs.model_edits), stepped from
 the same state with the control OGBench set, against OGBench (what the model edits change), and the port against
 that (what MJX changes; with impl='jax' its IK too, which sets the port's control). Both are reported per phase.
+`--edits-only --keep-meshes BODY ...` leaves those gripper links' meshes as OGBench has them: which link's boxes
+make the difference (docs/parity.md finding 51).
 """
 
 from __future__ import annotations

@@ -80,7 +80,8 @@ def apply(m: mujoco.MjModel, edits=JAX_EDITS, keep_meshes=()) -> mujoco.MjModel:
     if len(set(edits) & set(GRIPPER_EDITS)) > 1:
         raise ValueError(f'at most one of {list(GRIPPER_EDITS)}, got {sorted(set(edits) & set(GRIPPER_EDITS))}')
     meshed = {m.body(m.geom_bodyid[g]).name.split('/')[-1] for g in range(m.ngeom)
-              if m.geom_type[g] == mujoco.mjtGeom.mjGEOM_MESH and 'robotiq' in m.body(m.geom_bodyid[g]).name}
+              if m.geom_type[g] == mujoco.mjtGeom.mjGEOM_MESH and 'robotiq' in m.body(m.geom_bodyid[g]).name
+              and (m.geom_contype[g] or m.geom_conaffinity[g])}
     if set(keep_meshes) - meshed:
         raise ValueError(f'keep_meshes {sorted(set(keep_meshes) - meshed)} are not gripper bodies with meshes; '
                          f'those are {sorted(meshed)}')

@@ -1,6 +1,7 @@
 """Closed-loop success parity on record: every `envs.parity --closed-loop --json` file under docs/runs/, pooled.
 
   python -m envs.parity_record [DIR ...]     # default: docs/runs/closed_loop*/
+  python -m envs.parity_record --markdown    # the table of docs/parity.md
 
 Runs of one task with the same MJX impl, model edits and oracle policy are pooled when their `--seed`s differ:
 a seed draws its own reset states (`vgfm_mjx.evaluation.episode_seeds`) and oracle noise, so such runs are
@@ -129,6 +130,21 @@ def on_record(dirs=None) -> list[Pooled]:
     return pool(task_runs(sorted(p for d in dirs for p in d.glob('*.json'))))
 
 
+def markdown_table(rows: list[Pooled], with_edits: bool = False) -> str:
+    """The pooled closed loops as a Markdown table, one row per task, impl (and model, `with_edits`) and policy."""
+    head = ['task', 'impl', 'policy', 'episodes', 'seeds', 'OGBench', 'MJX', 'z', 'within 2 SE', 'length z']
+    lines = ['| ' + ' | '.join(head + (['model edits'] if with_edits else [])) + ' |',
+             '|' + '---|' * 3 + '---:|---|---:|---:|---:|---|---:|' + ('---|' if with_edits else '')]
+    for r in rows:
+        cells = [r.env_id.replace('-singletask', '').removesuffix('-v0'), r.impl, r.policy, str(r.episodes),
+                 ','.join(map(str, r.seeds)), f'{r.cpu_success:.3f}', f'{r.mjx_success:.3f}', f'{r.z:+.2f}',
+                 'yes' if r.within_2se else '**no**', '–' if r.length_z is None else f'{r.length_z:+.2f}']
+        if with_edits:
+            cells.append('(before finding 31)' if r.model_edits is None else ', '.join(r.model_edits) or 'none')
+        lines.append('| ' + ' | '.join(cells) + ' |')
+    return '\n'.join(lines)
+
+
 def main(argv=None) -> int:
     from envs import model_edits
 
@@ -136,9 +152,13 @@ def main(argv=None) -> int:
     p.add_argument('dirs', nargs='*', help='folders of envs.parity --closed-loop JSON files')
     p.add_argument('--all-models', action='store_true',
                    help='also runs made with model edits other than those the impl uses now')
+    p.add_argument('--markdown', action='store_true', help="a Markdown table (docs/parity.md's pooled table)")
     args = p.parse_args(argv)
     rows = [r for r in on_record(args.dirs or None)
             if args.all_models or (r.model_edits is not None and list(r.model_edits) == model_edits.recorded(r.impl))]
+    if args.markdown:
+        print(markdown_table(sorted(rows, key=lambda r: (r.impl, r.env_id)), args.all_models))
+        return 0
     print(f"{'task':<40} {'impl':<5} {'episodes':>8} {'seeds':<8} {'cpu':>6} {'mjx':>6} {'z':>6}  within 2 SE  length z")
     for r in sorted(rows, key=lambda r: (r.impl, r.env_id)):
         print(f"{r.env_id:<40} {r.impl:<5} {r.episodes:>8} {','.join(map(str, r.seeds)):<8} {r.cpu_success:>6.3f} "

@@ -55,7 +55,10 @@ def _place_on_goal(env, offset):
         u.set_xy(goal + offset)
 
 
-@pytest.mark.parametrize('env_id', [ANT, HUMANOID, SOCCER])
+# The humanoid and antsoccer cases compile their own ports (60-90 s each on a 2-core CI machine): slow, so the
+# default run keeps the ant's; `pytest -m slow` runs them.
+@pytest.mark.parametrize('env_id', [ANT, pytest.param(HUMANOID, marks=pytest.mark.slow),
+                                    pytest.param(SOCCER, marks=pytest.mark.slow)])
 def test_success_timing_and_one_step_match_ogbench(env_id):
     """Success body on the goal: OGBench and the port both report success on the first step ('pre': the
     state before the action), terminate, and give reward 0; 0.6 m away neither does. The next observation

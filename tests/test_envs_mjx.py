@@ -90,6 +90,8 @@ def test_closed_loop_runs_pool_over_seeds_and_count_a_seed_once(tmp_path):
     assert (r.episodes, r.seeds, r.cpu_successes, r.mjx_successes) == (200, [0, 1], 180, 162)
     assert abs(r.z + 2.58) < 0.01 and not r.within_2se
     assert r.length_z is None  # these runs carry no per-episode lengths
+    table = parity_record.markdown_table([r]).splitlines()  # docs/parity.md's pooled table
+    assert len(table) == 3 and table[2].split(' | ')[3:9] == ['200', '0,1', '0.900', '0.810', '-2.58', '**no**']
     runs = {}
     for seed, (cpu, mjx) in enumerate([([10, 20, 30], [12, 22, 35]), ([40, 50], [41, 52])]):
         task = {'env_id': 'cube-double-play-singletask-task4-v0', 'cpu_success': 1.0, 'mjx_success': 1.0,

@@ -3,6 +3,7 @@
 import warnings
 
 import numpy as np
+import pytest
 
 warnings.filterwarnings('ignore')
 
@@ -67,6 +68,7 @@ def test_paired_closed_loop_measures_cube_distances_in_metres_and_ogbench_agains
             assert row['cpu_length'] == row['perturbed_length'] and row['max_cube_apart_m'] == 0.0
 
 
+@pytest.mark.slow
 def test_box_overreach_compares_the_same_states_in_both_models(tmp_path):
     """bench/box_overreach.py: along one OGBench cube-double episode copied into both models, the pads (boxes in
     both) touch the cubes in exactly the same states, and wherever a gripper box touches a cube that its link's mesh
@@ -94,6 +96,7 @@ def test_box_overreach_compares_the_same_states_in_both_models(tmp_path):
         assert e['box_depth_m'] <= 0 and e['ogbench_gap_m'] > 0, e
 
 
+@pytest.mark.slow
 def test_oracle_one_step_edits_only_steps_c_mujoco_on_the_chosen_model(tmp_path):
     """bench/oracle_one_step.py --edits-only: C MuJoCo on an edited model from every state of an OGBench episode.
     Where no edited geom touches anything the step is OGBench's to the bit (the median step has no error); the
@@ -114,3 +117,11 @@ def test_oracle_one_step_edits_only_steps_c_mujoco_on_the_chosen_model(tmp_path)
     assert out['c_model_edits'] == edits and out['summary']['seconds']['mjx'] == 0.0
     err = np.array(out['episodes'][0]['edited_c_cube_err_m'])
     assert len(err) == out['episodes'][0]['cpu_length'] and np.median(err) == 0.0 and err.max() > 1e-4
+    # --keep-meshes with every gripper link: only the wrist's cylinder is a box, which never touches a cube, so the
+    # diagnostic model steps exactly as OGBench's does (docs/parity.md finding 51)
+    links = ['base_mount', 'base'] + [f'{side}_{link}' for side in ('left', 'right')
+                                      for link in ('driver', 'coupler', 'spring_link', 'follower')]
+    assert oracle_one_step.main(['cube-double-play-singletask-task4-v0', '--episodes', '1', '--edits-only',
+                                 '--keep-meshes', *links, '--json', str(f)]) == 0
+    out = json.loads(f.read_text())
+    assert out['c_kept_meshes'] == links and max(out['episodes'][0]['edited_c_cube_err_m']) == 0.0

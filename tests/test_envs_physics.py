@@ -449,6 +449,20 @@ def test_model_edits_persist_across_ogbench_resets_and_match_prepare_model():
     np.testing.assert_array_equal(bit_filter(m)[np.ix_(others, others)], bit_filter(pm)[np.ix_(others, others)])
     with pytest.raises(ValueError, match='known'):
         model_edits.apply(m, ('no_such_edit',))
+    # the diagnostic model of bench/oracle_one_step.py --keep-meshes: the named links keep OGBench's meshes, which
+    # collide as in OGBench (not with the boxes' bit), and only their spare visual geoms stay visual
+    kept = model_edits.apply(copy.deepcopy(pm), keep_meshes=('base', 'left_spring_link'))
+    names = {g: pm.body(pm.geom_bodyid[g]).name.split('/')[-1] for g in boxed}
+    for g in boxed:
+        if names[g] in ('base', 'left_spring_link'):
+            for field in ('geom_type', 'geom_dataid', 'geom_size', 'geom_contype', 'geom_conaffinity'):
+                np.testing.assert_array_equal(getattr(kept, field)[g], getattr(pm, field)[g], err_msg=field)
+            spare = [h for h in range(pm.ngeom) if pm.geom_bodyid[h] == pm.geom_bodyid[g] and h != g]
+            assert (kept.geom_type[spare] == pm.geom_type[spare]).all() and not kept.geom_contype[spare].any()
+        else:
+            assert kept.geom_type[g] == mujoco.mjtGeom.mjGEOM_BOX and kept.geom_contype[g] == m.geom_contype[g]
+    with pytest.raises(ValueError, match='not gripper bodies with meshes'):
+        model_edits.apply(copy.deepcopy(pm), keep_meshes=('left_pad',))
 
 
 def test_hull_boxes_contain_the_hull_and_shrink_with_more_boxes():
