@@ -17,9 +17,11 @@
 #                 process, and the kernel breakdown of one more control step (trace_ab_*.txt)
 #   als_cube      bench/physics_ab.py --patch active-line-search at 1600 worlds (docs/parity.md finding 25)
 #   (ab parts run each variant in its own process, ours first; AB_WARMUP=N steps first times later states)
-#   warp_cube, warp_scene, warp_ant, warp_humanoid  the bench_* sweep with MJX impl='warp' (MuJoCo Warp,
-#                 float32, OGBench's model unchanged but for MJX_MODEL_CHANGES['warp'])
+#   warp_cube, warp_scene, warp_cube_double, warp_ant, warp_humanoid  the bench_* sweep with MJX impl='warp'
+#                 (MuJoCo Warp, float32, OGBench's model unchanged but for MJX_MODEL_CHANGES['warp'])
 #   warp_cl_cube_single, warp_cl_cube_double, warp_cl_scene  the cl_* parts with the MJX side in MuJoCo Warp
+#                 (OGBench's side runs first, all tasks: building 200 envs a task took 21-57 s for scene on the
+#                 16-core H200 machine, so give one task, CL_TASKS=4, per call)
 #   prof_ant, prof_ant_small, prof_humanoid, prof_cube  bench/warp_profile.py on Warp (1,600 worlds, 50 control steps):
 #                 time per step, Newton iterations, contacts and constraint rows used, and the kernel trace's summary
 #                 (trace_prof_*.txt); prof_ant_small with smaller contact/constraint buffers; PROF_ARGS adds flags
@@ -123,6 +125,7 @@ for part in ${PARTS:-bench_cube cube_single bench_ant antmaze cube_double scene}
     bench_cube) bench cube cube-single-play-singletask-task2-v0 ${!lim:-200} ;;
     warp_cube) bench cube_warp cube-single-play-singletask-task2-v0 ${!lim:-200} "$WARP_BENCH" ;;
     warp_scene) bench scene_warp scene-play-singletask-task2-v0 ${!lim:-300} "$WARP_BENCH" ;;
+    warp_cube_double) bench cube_double_warp cube-double-play-singletask-task2-v0 ${!lim:-300} "$WARP_BENCH" ;;
     warp_ant) bench ant_warp antmaze-large-navigate-singletask-task1-v0 ${!lim:-200} "$WARP_BENCH" ;;
     warp_humanoid) bench humanoid_warp humanoidmaze-medium-navigate-singletask-task1-v0 ${!lim:-250} "$WARP_BENCH" ;;
     warp_cl_cube_single) parity warp_cl_cube_single cube-single-play-singletask-task2-v0 ${!lim:-300} "$CL_ONLY $WARP" ;;
