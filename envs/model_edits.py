@@ -79,12 +79,13 @@ def apply(m: mujoco.MjModel, edits=JAX_EDITS, keep_meshes=()) -> mujoco.MjModel:
         raise ValueError(f'unknown model edits {sorted(unknown)}; known: {list(EDITS)}')
     if len(set(edits) & set(GRIPPER_EDITS)) > 1:
         raise ValueError(f'at most one of {list(GRIPPER_EDITS)}, got {sorted(set(edits) & set(GRIPPER_EDITS))}')
-    meshed = {m.body(m.geom_bodyid[g]).name.split('/')[-1] for g in range(m.ngeom)
-              if m.geom_type[g] == mujoco.mjtGeom.mjGEOM_MESH and 'robotiq' in m.body(m.geom_bodyid[g]).name
-              and (m.geom_contype[g] or m.geom_conaffinity[g])}
-    if set(keep_meshes) - meshed:
-        raise ValueError(f'keep_meshes {sorted(set(keep_meshes) - meshed)} are not gripper bodies with meshes; '
-                         f'those are {sorted(meshed)}')
+    # the colliding gripper meshes the gripper edits change, by geom, with their bodies' names in the gripper
+    gripper_meshes = {g: m.body(m.geom_bodyid[g]).name.split('/')[-1] for g in range(m.ngeom)
+                      if m.geom_type[g] == mujoco.mjtGeom.mjGEOM_MESH and 'robotiq' in m.body(m.geom_bodyid[g]).name
+                      and (m.geom_contype[g] or m.geom_conaffinity[g])}
+    if set(keep_meshes) - set(gripper_meshes.values()):
+        raise ValueError(f'keep_meshes {sorted(set(keep_meshes) - set(gripper_meshes.values()))} are not gripper '
+                         f'bodies with meshes; those are {sorted(set(gripper_meshes.values()))}')
     boxed = []
     if GRIPPER_MESHES_TO_SLAB_BOXES in edits or GRIPPER_MESHES_TO_FITTED_SLAB_BOXES in edits:
         d = mujoco.MjData(m)
@@ -99,8 +100,7 @@ def apply(m: mujoco.MjModel, edits=JAX_EDITS, keep_meshes=()) -> mujoco.MjModel:
             m.geom_size[g] = (r, r, h)
             m.geom_rbound[g] = np.sqrt(2 * r * r + h * h)
             m.geom_aabb[g] = (0, 0, 0, r, r, h)
-        elif (m.geom_type[g] == mujoco.mjtGeom.mjGEOM_MESH and 'robotiq' in m.body(m.geom_bodyid[g]).name
-              and m.body(m.geom_bodyid[g]).name.split('/')[-1] not in keep_meshes):
+        elif g in gripper_meshes and gripper_meshes[g] not in keep_meshes:
             if GRIPPER_MESHES_OFF in edits:
                 m.geom_contype[g] = 0
                 m.geom_conaffinity[g] = 0
