@@ -133,8 +133,9 @@ def on_record(dirs=None) -> list[Pooled]:
 def markdown_table(rows: list[Pooled], with_edits: bool = False) -> str:
     """The pooled closed loops as a Markdown table, one row per task, impl (and model, `with_edits`) and policy."""
     head = ['task', 'impl', 'policy', 'episodes', 'seeds', 'OGBench', 'MJX', 'z', 'within 2 SE', 'length z']
-    lines = ['| ' + ' | '.join(head + (['model edits'] if with_edits else [])) + ' |',
-             '|' + '---|' * 3 + '---:|---|---:|---:|---:|---|---:|' + ('---|' if with_edits else '')]
+    head += ['model edits'] if with_edits else []
+    numbers = {'episodes', 'OGBench', 'MJX', 'z', 'length z'}  # right-aligned
+    lines = ['| ' + ' | '.join(head) + ' |', '|' + ''.join('---:|' if h in numbers else '---|' for h in head)]
     for r in rows:
         cells = [r.env_id.replace('-singletask', '').removesuffix('-v0'), r.impl, r.policy, str(r.episodes),
                  ','.join(map(str, r.seeds)), f'{r.cpu_success:.3f}', f'{r.mjx_success:.3f}', f'{r.z:+.2f}',
