@@ -65,7 +65,10 @@ def seeded_reset(ref, seed: int):
 
 def reset_statistics(env, n: int, seed: int, mjx_obs=None) -> dict:
     """Means, stds and ranges of n initial observations of OGBench's env against the port's (`mjx_obs`: the
-    port's n reset observations if already computed)."""
+    port's n reset observations if already computed), and a two-sample KS test per varying component (which
+    also sees differences of shape that leave the mean and std alone, e.g. a yaw drawn from another range)."""
+    from scipy.stats import ks_2samp
+
     ref = env.reference
     ref_obs = np.stack([seeded_reset(ref, seed + i)[0] for i in range(n)])
     if mjx_obs is None:
@@ -79,14 +82,19 @@ def reset_statistics(env, n: int, seed: int, mjx_obs=None) -> dict:
     z = np.where(varying, (m_m - m_r) / np.where(varying, se, 1.0), 0.0)
     const_err = np.abs(m_m - m_r)[~varying]
     ranges = [np.abs(mjx_obs.min(0) - ref_obs.min(0)), np.abs(mjx_obs.max(0) - ref_obs.max(0))]
+    ks_p = np.ones(ref_obs.shape[1])
+    for i in np.flatnonzero(varying):
+        ks_p[i] = ks_2samp(ref_obs[:, i], mjx_obs[:, i]).pvalue
     return {
         'resets': n, 'varying_components': int(varying.sum()),
         'max_abs_z': float(np.abs(z).max()), 'components_abs_z_over_3': int((np.abs(z) > 3).sum()),
         'std_ratio_range': [float((s_m / s_r)[varying].min()), float((s_m / s_r)[varying].max())],
         'constant_components_max_err': float(const_err.max()) if const_err.size else 0.0,
         'max_range_edge_err': float(np.max(ranges)),
+        'min_ks_p': float(ks_p[varying].min()) if varying.any() else 1.0,
+        'components_ks_p_under_0.001': int((ks_p[varying] < 1e-3).sum()),
         'per_component': {'ref_mean': m_r.tolist(), 'mjx_mean': m_m.tolist(), 'ref_std': s_r.tolist(),
-                          'mjx_std': s_m.tolist(), 'z': z.tolist()},
+                          'mjx_std': s_m.tolist(), 'z': z.tolist(), 'ks_p': ks_p.tolist()},
     }
 
 

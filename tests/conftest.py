@@ -76,3 +76,28 @@ def cube_dataset_dir(tmp_path_factory):
     write_random_dataset(str(root / 'cube-single-play-v0.npz'), env_id, episodes=4, steps=40, seed=0)
     write_random_dataset(str(root / 'cube-single-play-v0-val.npz'), env_id, episodes=1, steps=40, seed=1)
     return str(root)
+
+
+def _assert_same_reset_distribution(env, mjx_obs, constant_tol=1e-12):
+    """Against as many OGBench resets: no component's mean off by more than 4.5 standard errors (the max of
+    ~70 |z| values stays below 4 with probability > 0.99), no std ratio beyond 4 standard deviations of a
+    log std ratio (sqrt(2 / (n - 1)) for normal samples), and no component's two-sample KS p under 1e-4 (the
+    smallest of ~70 independent p values falls there with probability < 0.01). Components OGBench leaves
+    constant must match it to constant_tol."""
+    from envs.parity import reset_statistics
+
+    n = len(mjx_obs)
+    stats = reset_statistics(env, n, 0, mjx_obs)
+    assert stats['max_abs_z'] < 4.5, stats['max_abs_z']
+    lo, hi = stats['std_ratio_range']
+    bound = np.exp(4 * np.sqrt(2 / (n - 1)))
+    assert 1 / bound < lo and hi < bound, (lo, hi, bound)
+    assert stats['constant_components_max_err'] < constant_tol, stats['constant_components_max_err']
+    assert stats['min_ks_p'] > 1e-4, stats['min_ks_p']
+    return stats
+
+
+@pytest.fixture
+def assert_same_reset_distribution():
+    """The check above, for the ports' reset tests (a port's n reset observations against n of OGBench's)."""
+    return _assert_same_reset_distribution

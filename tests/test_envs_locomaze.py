@@ -88,23 +88,8 @@ def test_success_timing_and_one_step_match_ogbench(env_id):
             assert err < 1e-3
 
 
-def _assert_same_reset_distribution(env, mjx_obs):
-    """Against as many OGBench resets: no component's mean off by more than 4.5 standard errors (the max of
-    ~70 |z| values stays below 4 with probability > 0.99), no std ratio beyond 4 standard deviations of a
-    log std ratio (sqrt(2 / (n - 1)) for normal samples)."""
-    from envs.parity import reset_statistics
-
-    n = len(mjx_obs)
-    stats = reset_statistics(env, n, 0, mjx_obs)
-    assert stats['max_abs_z'] < 4.5, stats['max_abs_z']
-    lo, hi = stats['std_ratio_range']
-    bound = np.exp(4 * np.sqrt(2 / (n - 1)))
-    assert 1 / bound < lo and hi < bound, (lo, hi, bound)
-    assert stats['constant_components_max_err'] < 1e-12
-
-
 @pytest.mark.parametrize('env_id', [ANT, SOCCER])
-def test_ant_resets_are_ogbench_s(env_id):
+def test_ant_resets_are_ogbench_s(env_id, assert_same_reset_distribution):
     """qpos0 + U(+-0.1) everywhere (quaternions unnormalised, as OGBench leaves them), start cell(s) +-1 m,
     and the same distribution as OGBench's resets."""
     import jax
@@ -113,7 +98,7 @@ def test_ant_resets_are_ogbench_s(env_id):
     with jax.enable_x64(True):
         obs = np.asarray(jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), 64)).obs)
     assert obs.shape == (64, env.observation_size) and env.action_size == 8
-    _assert_same_reset_distribution(env, obs)
+    assert_same_reset_distribution(env, obs)
     assert np.abs(np.linalg.norm(obs[:, 3:7], axis=1) - 1.0).max() > 1e-3
     np.testing.assert_array_less(np.abs(obs[:, :2] - env.task_init_xy[env.task_id - 1]), 1.0)
     if env_id == SOCCER:
@@ -121,7 +106,7 @@ def test_ant_resets_are_ogbench_s(env_id):
         np.testing.assert_array_less(np.abs(obs[:, 17] - 0.5), 0.1)
 
 
-def test_humanoid_resets_are_contact_free_and_ogbench_s():
+def test_humanoid_resets_are_contact_free_and_ogbench_s(assert_same_reset_distribution):
     """Rejection sampling: no contact in any reset pose at xy = (0, 0), where OGBench tests it (checked with C
     MuJoCo; moved to the start xy, a limb may then touch a wall, in OGBench too), quaternion components in
     [0, 1] and normalised, hinges inside their ranges, root at height 1.5 and the start cell +- 1 m; the same
@@ -134,7 +119,7 @@ def test_humanoid_resets_are_contact_free_and_ogbench_s():
         states = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(1), 32))
     qpos = np.asarray(states.data.qpos)
     assert states.obs.shape == (32, 69) and env.action_size == 21
-    _assert_same_reset_distribution(env, states.obs)
+    assert_same_reset_distribution(env, states.obs)
     np.testing.assert_allclose(np.linalg.norm(qpos[:, 3:7], axis=1), 1.0, atol=1e-12)
     assert qpos[:, 3:7].min() >= 0 and np.all(qpos[:, 2] == 1.5)
     rng = env.hinge_range

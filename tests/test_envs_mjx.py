@@ -317,6 +317,20 @@ def test_mjx_backend_rolls_out_members_and_flow_steps():
     assert 0 < success.mean() < 1  # the policies' actions decide success
 
 
+@pytest.mark.slow  # compiling the cube port's reset: about 4 minutes on 2 busy CPU cores
+def test_cube_resets_are_ogbench_s(cube_env, assert_same_reset_distribution):
+    """The cube port's resets against as many of OGBench's: the same distribution in every observation component
+    (means, stds and KS tests), and the components OGBench leaves constant equal to its values up to float64
+    rounding (1.6e-12 seen)."""
+    import jax
+
+    with jax.enable_x64(True):
+        obs = np.asarray(jax.jit(jax.vmap(cube_env.reset))(jax.random.split(jax.random.PRNGKey(2), 256)).obs)
+    assert obs.shape == (256, cube_env.observation_size) and obs.dtype == np.float64
+    stats = assert_same_reset_distribution(cube_env, obs, constant_tol=1e-10)
+    assert stats['varying_components'] >= 12  # arm, effector and cube components vary from reset to reset
+
+
 @pytest.mark.slow  # the cube port's rollout programs: about 4 minutes to compile on 2 CPU cores
 def test_mjx_backend_rolls_out_the_cube_port(cube_env):
     """Two members on different tasks, two T values, one jitted rollout of the cube port (shortened time limit,
