@@ -35,6 +35,8 @@ import numpy as np
 from envs.manipspace import XYZ_SCALE
 
 LONG_CUBE_SINGLE = 100  # control steps: cube-single's episodes are ~64 steps when the first grasp holds, 150+ when it misses
+# what the port's reset leaves zero and OGBench's reset leaves as its goal pass (two random steps) set them
+ZERO_AT_PORT_RESET = ('ctrl', 'act', 'qacc_warmstart', 'cfrc_ext')
 APART_M = {'0.1mm': 1e-4, '1mm': 1e-3, '1cm': 1e-2}  # cube distances between the sides whose first step is reported
 
 
@@ -179,6 +181,10 @@ def main(argv=None) -> int:
                    help="the second side: the MJX port, or OGBench's env again from a perturbed start (--perturb)")
     p.add_argument('--perturb', type=float, metavar='EPS',
                    help='--against ogbench: metres each cube of the second side starts moved sideways')
+    p.add_argument('--zero-reset-leftovers', action='store_true',
+                   help="start the port from OGBench's reset with ctrl, act, the solver's warm start and the contact "
+                        "forces zeroed, as the port's own reset leaves them (OGBench's reset leaves its goal pass's "
+                        "there): whether that hidden state changes the episodes")
     p.add_argument('--batch', type=int, default=16, help='MJX worlds per program (16: see envs.parity --rollout-batch)')
     p.add_argument('--long-steps', type=int, default=None,
                    help=f'episodes this long or longer count as long (the first grasp missed); default '
@@ -191,6 +197,8 @@ def main(argv=None) -> int:
         p.error(f'--long-steps must be 0 (count none) or a number of control steps, got {args.long_steps}')
     if (args.against == 'ogbench') != (args.perturb is not None):
         p.error('--perturb EPS goes with --against ogbench, and --against ogbench needs it (0: identical starts)')
+    if args.zero_reset_leftovers and args.against != 'mjx':
+        p.error("--zero-reset-leftovers changes the port's start; it goes with --against mjx")
     if args.perturb is not None and args.perturb < 0:
         p.error(f'--perturb is a distance in metres, got {args.perturb}')
     other = 'mjx' if args.against == 'mjx' else 'perturbed'  # the second side's name in the output
@@ -219,6 +227,8 @@ def main(argv=None) -> int:
         t0 = time.perf_counter()
         if args.against == 'mjx':
             starts = {k: np.stack([a[k] for a in arrays]) for k in arrays[0]}
+            if args.zero_reset_leftovers:
+                starts.update({k: np.zeros_like(starts[k]) for k in ZERO_AT_PORT_RESET})
             o_success, o_length, o_obs = run_port(port, starts, goals, seeds, args.noise, args.seed, max_steps,
                                                   args.batch)
         else:
@@ -259,6 +269,7 @@ def main(argv=None) -> int:
     out = {'env_id': args.env_id, 'against': args.against, 'seed': args.seed, 'noise': args.noise,
            'summary': summary, 'episodes': rows}
     if args.against == 'mjx':
+        out.update(zero_reset_leftovers=args.zero_reset_leftovers)
         out.update(impl=args.impl, device=str(jax.devices()[0].device_kind), mjx_model_edits=model_edits.recorded(args.impl))
     else:
         out.update(perturb_m=args.perturb)
