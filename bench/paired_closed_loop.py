@@ -269,8 +269,8 @@ def main(argv=None) -> int:
     out = {'env_id': args.env_id, 'against': args.against, 'seed': args.seed, 'noise': args.noise,
            'summary': summary, 'episodes': rows}
     if args.against == 'mjx':
-        out.update(zero_reset_leftovers=args.zero_reset_leftovers)
-        out.update(impl=args.impl, device=str(jax.devices()[0].device_kind), mjx_model_edits=model_edits.recorded(args.impl))
+        out.update(impl=args.impl, device=str(jax.devices()[0].device_kind), mjx_model_edits=model_edits.recorded(args.impl),
+                   zero_reset_leftovers=args.zero_reset_leftovers)
     else:
         out.update(perturb_m=args.perturb)
     print(f"{'start seed':>11} {'cpu':>9} {other:>9} {'apart 0.1mm':>11} {'1mm':>5} {'1cm':>5}")
