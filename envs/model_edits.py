@@ -83,9 +83,10 @@ def apply(m: mujoco.MjModel, edits=JAX_EDITS, keep_meshes=()) -> mujoco.MjModel:
     gripper_meshes = {g: m.body(m.geom_bodyid[g]).name.split('/')[-1] for g in range(m.ngeom)
                       if m.geom_type[g] == mujoco.mjtGeom.mjGEOM_MESH and 'robotiq' in m.body(m.geom_bodyid[g]).name
                       and (m.geom_contype[g] or m.geom_conaffinity[g])}
-    if set(keep_meshes) - set(gripper_meshes.values()):
-        raise ValueError(f'keep_meshes {sorted(set(keep_meshes) - set(gripper_meshes.values()))} are not gripper '
-                         f'bodies with meshes; those are {sorted(set(gripper_meshes.values()))}')
+    unknown_bodies = set(keep_meshes) - set(gripper_meshes.values())
+    if unknown_bodies:
+        raise ValueError(f'keep_meshes {sorted(unknown_bodies)} are not gripper bodies with meshes; '
+                         f'those are {sorted(set(gripper_meshes.values()))}')
     boxed = []
     if GRIPPER_MESHES_TO_SLAB_BOXES in edits or GRIPPER_MESHES_TO_FITTED_SLAB_BOXES in edits:
         d = mujoco.MjData(m)
