@@ -71,6 +71,12 @@ def mcnemar_p(b: int, c: int) -> float:
     return min(1.0, 2 * tail)
 
 
+def discordant_counts(name: str, a: np.ndarray, b: np.ndarray, a_name: str, b_name: str) -> dict:
+    """The pairs where only one side has the (boolean) property, and McNemar's exact p for them."""
+    only_a, only_b = int((a & ~b).sum()), int((b & ~a).sum())
+    return {f'{name}_only_{a_name}': only_a, f'{name}_only_{b_name}': only_b, f'{name}_mcnemar_p': mcnemar_p(only_a, only_b)}
+
+
 def cube_distances(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """(T, cubes) distances in metres between two cube-position traces (T, 3 x cubes, observation units), over
     their common length."""
@@ -251,15 +257,11 @@ def main(argv=None) -> int:
     cs, ms = np.array([r['cpu_success'] for r in rows]), np.array([r[f'{other}_success'] for r in rows])
     c_len, m_len = (np.array([r[k] for r in rows]) for k in ('cpu_length', f'{other}_length'))
 
-    def discordant(name, c, m):  # pairs where only one side has the property, and McNemar's p for them
-        b, d = int((c & ~m).sum()), int((m & ~c).sum())
-        return {f'{name}_only_cpu': b, f'{name}_only_{other}': d, f'{name}_mcnemar_p': mcnemar_p(b, d)}
-
     summary = {'episodes': len(rows), 'cpu_success': float(cs.mean()), f'{other}_success': float(ms.mean()),
-               **discordant('success', cs, ms), 'equal_lengths': int((c_len == m_len).sum())}
+               **discordant_counts('success', cs, ms, 'cpu', other), 'equal_lengths': int((c_len == m_len).sum())}
     if long_steps:
         cl, ml = c_len >= long_steps, m_len >= long_steps
-        summary.update(discordant('long', cl, ml), long_both=int((cl & ml).sum()), long_steps=long_steps)
+        summary.update(discordant_counts('long', cl, ml, 'cpu', other), long_both=int((cl & ml).sum()), long_steps=long_steps)
     for k in APART_M:  # episodes whose cubes never part that far, and the median first step of the others
         steps = [r[f'cube_apart_{k}_step'] for r in rows if r[f'cube_apart_{k}_step'] is not None]
         summary[f'never_apart_{k}'] = len(rows) - len(steps)
