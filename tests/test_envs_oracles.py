@@ -125,3 +125,35 @@ def test_oracle_one_step_edits_only_steps_c_mujoco_on_the_chosen_model(tmp_path)
                                  '--keep-meshes', *links, '--json', str(f)]) == 0
     out = json.loads(f.read_text())
     assert out['c_kept_meshes'] == links and max(out['episodes'][0]['edited_c_cube_err_m']) == 0.0
+
+
+@pytest.mark.slow
+def test_replay_port_starts_puts_ogbench_at_the_ports_reset(tmp_path):
+    """bench/replay_port_starts.py: OGBench's env moved to the port's reset of an episode seed observes what the
+    port observes there (the copy is exact, not a re-draw: another seed's start differs), and a record with
+    another episode count stops with the count to pass."""
+    import json
+    import pathlib
+    import sys
+
+    sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / 'bench'))
+    import jax
+    import replay_port_starts as rps
+
+    from envs import registry
+
+    with jax.enable_x64(True):
+        port = registry.make('cube-single-play-singletask-task4-v0')
+        reset = jax.jit(port.reset_task)
+        starts = [rps.port_start(reset, 4, s) for s in (11, 12)]
+        for s, start in zip((11, 12), starts):
+            ob = rps.ogbench_at(port.reference, start, s)
+            assert np.abs(ob - start['obs']).max() < 1e-9
+        assert np.abs(starts[0]['obs'] - starts[1]['obs']).max() > 1e-3
+    rec = tmp_path / 'rec.json'
+    rows = [{'env_id': 'cube-single-play-singletask-task4-v0',
+             'per_episode': {side: {'success': [1, 1], 'length': [64, 70]} for side in ('cpu', 'mjx')}}]
+    rec.write_text(json.dumps({'seed': 0, 'closed_loop': [{'policy': 'oracle', 'tasks': rows}]}))
+    with pytest.raises(SystemExit, match='pass --episodes 2'):
+        rps.recorded_episodes(str(rec), 'cube-single-play-singletask-task4-v0', 3)
+    assert rps.recorded_episodes(str(rec), 'cube-single-play-singletask-task4-v0', 2)['mjx']['length'] == [64, 70]
