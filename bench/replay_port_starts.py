@@ -127,7 +127,7 @@ def main(argv=None) -> int:
     print(f"{'start seed':>11} {'ogbench':>9} {'mjx (rec.)':>10}")
     for r in rows:
         m = (r.get('recorded_mjx_success'), r.get('recorded_mjx_length'))
-        if m[1] != r['ogbench_length'] or (long_steps and r['ogbench_length'] >= long_steps):
+        if (m[1] is not None and m[1] != r['ogbench_length']) or (long_steps and r['ogbench_length'] >= long_steps):
             print(f"{r['start_seed']:>11} {int(r['ogbench_success'])}/{r['ogbench_length']:>3}{'':>4} "
                   f"{'-' if m[0] is None else f'{int(m[0])}/{m[1]:>3}':>10}")
     print(json.dumps(summary))
