@@ -180,6 +180,22 @@ def episode_arguments(p: argparse.ArgumentParser, episodes: int) -> None:
     p.add_argument('--impl', default='jax', choices=['jax', 'warp'])
 
 
+def long_steps_argument(p: argparse.ArgumentParser) -> None:
+    """--long-steps: the episode length from which an episode counts as long (read it with `long_steps_of`)."""
+    p.add_argument('--long-steps', type=int, default=None,
+                   help=f'episodes this long or longer count as long (the first grasp missed); default '
+                        f'{LONG_CUBE_SINGLE} for cube-single, 0 (none counted) elsewhere')
+
+
+def long_steps_of(p: argparse.ArgumentParser, args) -> int:
+    """--long-steps as given (0: count none; a negative number stops with a message), else the env's default."""
+    if args.long_steps is not None and args.long_steps < 0:
+        p.error(f'--long-steps must be 0 (count none) or a number of control steps, got {args.long_steps}')
+    if args.long_steps is not None:
+        return args.long_steps
+    return LONG_CUBE_SINGLE if args.env_id.startswith('cube-single-') else 0
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     episode_arguments(p, 48)
@@ -192,15 +208,12 @@ def main(argv=None) -> int:
                         "forces zeroed, as the port's own reset leaves them (OGBench's reset leaves its goal pass's "
                         "there): whether that hidden state changes the episodes")
     p.add_argument('--batch', type=int, default=16, help='MJX worlds per program (16: see envs.parity --rollout-batch)')
-    p.add_argument('--long-steps', type=int, default=None,
-                   help=f'episodes this long or longer count as long (the first grasp missed); default '
-                        f'{LONG_CUBE_SINGLE} for cube-single, 0 (none counted) elsewhere')
+    long_steps_argument(p)
     p.add_argument('--json')
     p.add_argument('--traces', metavar='NPZ', help="save both sides' observations of every step: cpu_E and "
                    f"<other>_E for episode E (float64; cube positions are x{XYZ_SCALE:g} metres)")
     args = p.parse_args(argv)
-    if args.long_steps is not None and args.long_steps < 0:
-        p.error(f'--long-steps must be 0 (count none) or a number of control steps, got {args.long_steps}')
+    long_steps = long_steps_of(p, args)
     if (args.against == 'ogbench') != (args.perturb is not None):
         p.error('--perturb EPS goes with --against ogbench, and --against ogbench needs it (0: identical starts)')
     if args.zero_reset_leftovers and args.against != 'mjx':
@@ -221,8 +234,6 @@ def main(argv=None) -> int:
         seeds = episode_seeds([task - 1], args.episodes, eval_round=args.seed)[0]
         max_steps = int(port.max_episode_steps)
         cube = cube_positions(port)
-        long_steps = args.long_steps if args.long_steps is not None else \
-            (LONG_CUBE_SINGLE if args.env_id.startswith('cube-single-') else 0)
         t0 = time.perf_counter()
         cpu, arrays = [], []
         for s in seeds:

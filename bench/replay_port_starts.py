@@ -25,7 +25,8 @@ import time
 import warnings
 
 import numpy as np
-from paired_closed_loop import LONG_CUBE_SINGLE, cube_port, discordant_counts, episode_arguments, run_ogbench
+from paired_closed_loop import (cube_port, discordant_counts, episode_arguments, long_steps_argument, long_steps_of,
+                                run_ogbench)
 
 
 def port_start(reset, task: int, seed: int):
@@ -69,10 +70,10 @@ def main(argv=None) -> int:
     episode_arguments(p, 48)
     p.add_argument('--record', metavar='JSON', help="the envs.parity --closed-loop JSON of the run whose MJX side "
                    "started from these states (same env, --seed and --episodes): pairs each episode with its result")
-    p.add_argument('--long-steps', type=int, default=None,
-                   help=f'episodes this long or longer count as long; default {LONG_CUBE_SINGLE} for cube-single, 0 elsewhere')
+    long_steps_argument(p)
     p.add_argument('--json')
     args = p.parse_args(argv)
+    long_steps = long_steps_of(p, args)
     record = recorded_episodes(args.record, args.env_id, args.episodes) if args.record else None
     if record is not None and record['seed'] not in (None, args.seed):
         p.error(f"{args.record} ran with --seed {record['seed']}, not {args.seed}")
@@ -88,8 +89,6 @@ def main(argv=None) -> int:
         goals = port.task_goal_xyzs[task - 1:task]
         seeds = episode_seeds([task - 1], args.episodes, eval_round=args.seed)[0]
         max_steps = int(port.max_episode_steps)
-        long_steps = args.long_steps if args.long_steps is not None else \
-            (LONG_CUBE_SINGLE if args.env_id.startswith('cube-single-') else 0)
         t0 = time.perf_counter()
         rows = []
         for e, s in enumerate(seeds):
