@@ -54,13 +54,14 @@ class UnknownEnvError(ValueError):
 # only these are the default evaluation backend ('auto'). tests/test_envs_mjx.py checks that each has 200-episode
 # parity JSONs for its five tasks in docs/runs/. cube-single on MuJoCo Warp: all five tasks agree over 200 episodes
 # (docs/parity.md, finding 36; |z| <= 0.58) and its sweep is 6.9x the cpu backend (docs/benchmarks.md, session 13).
+# scene on MuJoCo Warp: all five tasks agree over 200 episodes (pooled table; |z| <= 0.62) and on an H200 its sweep
+# (66.7 s; 205 s counting the first run's kernel builds and the compile, session 34) beats the cpu backend's on the
+# same kind of machine (about 470 s, session 37) by 7x (2.3x).
 # Not cube-single on MJX-JAX: its sweep is 2.3x slower than the cpu backend on a 16-core H100 machine (session 8).
-# cube-double and scene on MuJoCo Warp have their 200-episode parity too (docs/parity.md, pooled table), and
-# scene's Warp sweep is 79x sequential evaluation on an H200 (session 34), but neither sweep has been timed against
-# the cpu backend yet (cube-double's not at all); on MJX-JAX they lack closed loops with today's model. Locomotion
-# has no goal-reaching policy to measure success parity with (there MJX-JAX is 1.7x faster than the cpu backend
-# and MuJoCo Warp 9-11x).
-DEFAULT_READY: dict[str, tuple[str, ...]] = {'cube-single-play': ('warp',)}
+# cube-double on MuJoCo Warp has its 200-episode parity too, but its sweep has never been timed; on MJX-JAX
+# cube-double and scene lack closed loops with today's model. Locomotion has no goal-reaching policy to measure
+# success parity with (there MJX-JAX is 1.7x faster than the cpu backend and MuJoCo Warp 9-11x).
+DEFAULT_READY: dict[str, tuple[str, ...]] = {'cube-single-play': ('warp',), 'scene-play': ('warp',)}
 
 
 def known_env_ids() -> list[str]:
