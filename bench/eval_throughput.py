@@ -5,7 +5,8 @@
 
 - mjx: the MJX backend, all T values, members and episodes in one jitted rollout (compiled ahead of time;
   compile reported apart). Physics in float64 unless --mjx-precision float32.
-- cpu: the CPU reference backend, OGBench's envs in lockstep in worker processes, one policy call per step.
+- cpu: the CPU reference backend, OGBench's envs in lockstep in worker processes, one policy call per step;
+  one T value after another, each timed and printed as it ends (a time limit keeps the finished ones).
 - sequential: the reference implementations' way: one OGBench env, one episode after another, one jitted
   policy call per step. It runs `--sequential-episodes` episodes and scales the time to the full sweep
   (every episode runs to the time limit with the untrained policy used here, so the work per episode is
@@ -47,9 +48,20 @@ def bench_backend(name, env_ids, episodes, agent, params, flow_steps, seeds, wor
         backend, build_s = timed(lambda: make_backend(name, env_ids, episodes, workers))
     try:
         key = jax.random.PRNGKey(0)
-        res, first_s = timed(lambda: evaluate(backend, agent, params, flow_steps, key, seeds))
+        if name != 'mjx':  # one T value at a time, each printed as it ends: a time limit keeps what finished
+            res, per_t = {}, []
+            for t in flow_steps:
+                out, t_s = timed(lambda: evaluate(backend, agent, params, [t], key, seeds))
+                res.update(out)
+                per_t.append(t_s)
+                print(f'{name} T={t}: {t_s:.1f} s ({out[t]["length"].size} episodes)', flush=True)
+            first_s = sum(per_t)
+        else:
+            res, first_s = timed(lambda: evaluate(backend, agent, params, flow_steps, key, seeds))
         compile_s = getattr(backend, 'last_compile_s', 0.0)  # mjx compiles ahead of time inside the call
         row = {'backend': name, 'build_s': build_s, 'compile_s': compile_s, 'run_s': first_s - compile_s}
+        if name != 'mjx':
+            row['per_t_s'] = per_t
         if repeats > 1:  # the same sweep again (MuJoCo Warp builds its kernels at their first launch, in run 1)
             runs = [first_s - compile_s] + [timed(lambda: evaluate(backend, agent, params, flow_steps, key, seeds))[1]
                                             for _ in range(repeats - 1)]
