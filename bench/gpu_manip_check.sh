@@ -4,6 +4,7 @@
 #   bench_cube    bench/eval_throughput.py, cube-single task 2: 8 seeds x 50 episodes x T in {1,2,5,10}
 #                 (mjx, sequential, cpu)
 #   bench_scene   the same for scene task 2 (750 steps)
+#   bench_cube_double  the same for cube-double task 2 (500 steps)
 #   bench_ant     the same for antmaze-large task 1 (1000 steps)
 #   bench_humanoid  the same for humanoidmaze-medium task 1 (2000 steps)
 #   cube_single   envs.parity: resets, one-step and open-loop agreement, closed-loop oracle success (200/task)
@@ -138,6 +139,7 @@ for part in ${PARTS:-bench_cube cube_single bench_ant antmaze cube_double scene}
     prof_cube) warp_prof prof_cube cube-single-play-singletask-task2-v0 ${!lim:-350} ;;
     warp_parity) parity cube_single_warp cube-single-play-singletask-task2-v0 ${!lim:-150} "$WARP" ;;
     bench_scene) bench scene scene-play-singletask-task2-v0 ${!lim:-400} ;;
+    bench_cube_double) bench cube_double cube-double-play-singletask-task2-v0 ${!lim:-300} ;;
     bench_ant) bench ant antmaze-large-navigate-singletask-task1-v0 ${!lim:-150} ;;
     bench_humanoid) bench humanoid humanoidmaze-medium-navigate-singletask-task1-v0 ${!lim:-200} ;;
     cube_single) parity cube_single cube-single-play-singletask-task2-v0 ${!lim:-150} "$CL" ;;
