@@ -29,20 +29,13 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     warnings.filterwarnings('ignore')
     from envs import model_edits, registry
-    from envs.oracles import CubeOraclePolicy, SceneOraclePolicy
+    from envs.oracles import task_oracle
     from vgfm_mjx.evaluation.cpu_worker import make_ogbench_env
 
     env_id = args.env_id
     if not env_id.startswith(('cube-', 'scene-')) or registry.task_number(env_id) is None:
         raise SystemExit(f'{env_id}: give a cube or scene singletask id with its task, e.g. scene-play-singletask-task5-v0')
     port = registry.make(env_id)  # only for the task goals and the oracles' reference env
-    t = registry.task_number(env_id) - 1
-    goals = port.task_goal_xyzs[t:t + 1]
-    oracle = CubeOraclePolicy
-    if env_id.startswith('scene-'):
-        oracle = SceneOraclePolicy
-        goals = {'xyzs': goals, 'buttons': port.task_goal_buttons[t:t + 1],
-                 'drawer': port.task_goal_drawer[t:t + 1], 'window': port.task_goal_window[t:t + 1]}
     envs = [make_ogbench_env(env_id) for _ in range(args.episodes)]
     obs = []
     for i, e in enumerate(envs):
@@ -54,7 +47,7 @@ def main(argv=None) -> int:
     robot = np.array([m.body(b).name.startswith('ur5e/') for b in m.geom_bodyid])
     link = {g: m.body(m.geom_bodyid[g]).name.split('/')[-1] for g in range(m.ngeom)
             if 'robotiq' in m.body(m.geom_bodyid[g]).name and 'pad' not in m.body(m.geom_bodyid[g]).name}
-    policy = oracle(port.reference, goals, args.episodes, noise=args.noise, seed=args.seed)
+    policy = task_oracle(port, registry.task_number(env_id) - 1, args.episodes, noise=args.noise, seed=args.seed)
     steps = collections.Counter()
     active = np.ones(args.episodes, bool)
     success = np.zeros(args.episodes, bool)

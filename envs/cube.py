@@ -6,8 +6,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from envs import broadphase
 from envs.interface import EnvState
-from envs.manipspace import XYZ_CENTER, XYZ_SCALE, ManipSpaceMjx
+from envs.manipspace import JAX_BROADPHASE_PAIRS, XYZ_CENTER, XYZ_SCALE, ManipSpaceMjx
 
 GOAL_TOLERANCE = 0.04  # OGBench: a cube is at its goal within 4 cm
 
@@ -23,8 +24,9 @@ def z_quat(yaw):
 
 
 class CubeMjx(ManipSpaceMjx):
-    def __init__(self, env_id: str, impl: str = 'jax', success_timing: str = 'pre'):
-        super().__init__(env_id, impl, success_timing)
+    def __init__(self, env_id: str, impl: str = 'jax', success_timing: str = 'pre',
+                 jax_broadphase_pairs: int | None = JAX_BROADPHASE_PAIRS):
+        super().__init__(env_id, impl, success_timing, jax_broadphase_pairs)
         u = self.reference.unwrapped
         self.num_cubes = int(u._num_cubes)
         self.num_subtasks = self.num_cubes
@@ -90,6 +92,7 @@ class CubeMjx(ManipSpaceMjx):
         return qpos, jnp.asarray(self.task_goal_xyzs, dtype)[task_index]
 
     def initial_state(self, d, extras) -> EnvState:
+        extras = dict(extras, broadphase_overflow=broadphase.broadphase_overflow(self.model, d))  # sticky: see step
         return EnvState.initial(d, self.observation(d, extras), extras)
 
     def reference_arrays(self, ref_env) -> dict:

@@ -35,10 +35,18 @@ def _overflow_mask() -> int:
     return sum(int(f) for f in _overflow_flags())
 
 
+# Not a MuJoCo Warp bit: MJX-JAX's box broad phase (envs.broadphase) found more pairs within reach than it collides
+BROADPHASE_OVERFLOW = 1 << 40
+
+
 def overflow_names(bits) -> str:
-    """MuJoCo Warp's overflow bits (any ints, or'ed together) as names: 'narrowphase, nefc'; '' for none."""
+    """Overflow bits (any ints, or'ed together: MuJoCo Warp's, BROADPHASE_OVERFLOW) as names: 'narrowphase,
+    nefc'; '' for none."""
     bits = int(np.bitwise_or.reduce(np.asarray(bits, np.int64).ravel(), initial=0))
-    return ', '.join(f.name.lower() for f in _overflow_flags() if bits & int(f))
+    names = ['box broad phase'] if bits & BROADPHASE_OVERFLOW else []
+    if bits & ~BROADPHASE_OVERFLOW:
+        names += [f.name.lower() for f in _overflow_flags() if bits & int(f)]
+    return ', '.join(names)
 
 
 class EnvState(flax.struct.PyTreeNode):
@@ -93,14 +101,20 @@ class MjxEnv:
         contact buffer by it (blank_data); impl='jax' ignores it."""
         self.warp_batch = int(worlds)
 
-    def buffer_overflows(self, data) -> np.ndarray:
-        """Per world of batched mjx `data` (its batch shape), MuJoCo Warp's overflow bits for its buffers since
-        the world's reset, 0 where none overflowed (`overflow_names` reads them). Warp drops what does not fit
-        (contacts past naconmax, constraint rows past njmax, collision work past its buffers) and only prints a
-        warning; the bits are sticky until a reset, so a world's last state tells. MJX-JAX has fixed slots: 0."""
+    def buffer_overflows(self, state) -> np.ndarray:
+        """Per world of a batched EnvState (or its mjx data; its batch shape), the overflow bits since the
+        world's reset, 0 where none overflowed (`overflow_names` reads them). MuJoCo Warp drops what does not fit
+        its buffers (contacts past naconmax, constraint rows past njmax, collision work past its buffers) and only
+        prints a warning; its bits are sticky until a reset, so a world's last state tells. MJX-JAX has fixed
+        slots; with the box broad phase of the manipulation ports a state records whether a substep had more
+        pairs within reach than it collides (BROADPHASE_OVERFLOW; only an EnvState carries it)."""
+        data = state.data if isinstance(state, EnvState) else state
         shape = np.shape(data.qpos)[:-1]
         if self.impl != 'warp':
-            return np.zeros(shape, np.int64)
+            over = state.extras.get('broadphase_overflow') if isinstance(state, EnvState) else None
+            if over is None:
+                return np.zeros(shape, np.int64)
+            return np.where(np.asarray(over).reshape(shape), BROADPHASE_OVERFLOW, 0).astype(np.int64)
         return np.asarray(data._impl.overflow).reshape(shape) & _overflow_mask()
 
     def contacts_in_buffer(self, data) -> int:
@@ -112,6 +126,14 @@ class MjxEnv:
         """Raise PhysicsOverflowError if any of `bits` (per episode, from buffer_overflows) is set, for a rollout
         that stepped `worlds` worlds together."""
         bad = int(np.count_nonzero(bits))
+        if bad and self.impl != 'warp':
+            raise PhysicsOverflowError(
+                f'MJX-JAX\'s box broad phase found more than {getattr(self, "jax_broadphase_pairs", None)} geom pairs '
+                f'within reach in one collision-function group in {bad} of {np.size(bits)} episodes of {self.env_id}: '
+                'pairs that could touch were not collided, so these results are not OGBench\'s physics. Rerun with '
+                'more pairs per group (registry.make(..., jax_broadphase_pairs=K); envs.parity: '
+                '--jax-broadphase-pairs K, 0 for none), or evaluate on OGBench\'s own envs (train.py / eval.py: '
+                '--eval-backend cpu).')
         if bad:
             raise PhysicsOverflowError(
                 f'MuJoCo Warp overflowed its buffers ({overflow_names(bits)}) in {bad} of {np.size(bits)} episodes of '

@@ -18,7 +18,7 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
-from envs import model_edits, physics
+from envs import broadphase, model_edits, physics
 from envs.controllers import DiffIK, quat_mul, yaw_of_mat
 from envs.interface import EnvState, MjxEnv
 
@@ -26,6 +26,10 @@ XYZ_CENTER = np.array([0.425, 0.0, 0.0])
 XYZ_SCALE = 10.0
 GRIPPER_SCALE = 3.0
 ACTION_SCALE = np.array([0.05, 0.05, 0.05, 0.3, 1.0])  # OGBench's unnormalisation of the relative action
+
+# Box broad phase (envs.broadphase): pairs collided per collision-function group. In oracle episodes of scene at most
+# 9 box pairs and 8 capsule-box pairs were within reach at once (docs/parity.md, finding 65)
+JAX_BROADPHASE_PAIRS = 32
 
 # What the JAX backend (impl='jax') needs changed in OGBench's model (the first two are envs.model_edits, which
 # OGBench's CPU envs can take too). impl='warp' uses the model unchanged.
@@ -46,6 +50,10 @@ MJX_MODEL_CHANGES = {
         'over a grid of slide positions 2 cm past each limit) are excluded from collision detection: MJX-JAX has '
         'no broad phase, so every remaining pair costs a contact slot each substep; C MuJoCo never finds '
         'contacts between them',
+        f'a box broad phase (envs.broadphase; `jax_broadphase_pairs`, default {JAX_BROADPHASE_PAIRS}): per '
+        'collision-function group only the K pairs nearest by their bounding boxes are collided; a substep with '
+        'more than K pairs within reach is flagged and stops evaluation and parity, so no pair that can touch '
+        'is left out',
     ),
     'warp': (),
 }
@@ -145,7 +153,10 @@ def exclude_body_pairs(model, pairs):
 class ManipSpaceMjx(MjxEnv):
     """Arm, gripper, IK controller, proprioceptive observation and step loop shared by cube and scene."""
 
-    def __init__(self, env_id: str, impl: str = 'jax', success_timing: str = 'pre'):
+    def __init__(self, env_id: str, impl: str = 'jax', success_timing: str = 'pre',
+                 jax_broadphase_pairs: int | None = JAX_BROADPHASE_PAIRS):
+        """`jax_broadphase_pairs`: impl='jax' only, pairs per collision-function group of the box broad phase
+        (envs.broadphase); None collides every pair in every substep, as MJX does."""
         if success_timing not in ('pre', 'post'):
             raise ValueError("success_timing must be 'pre' (OGBench >= 1.2) or 'post' (before 1.2)")
         self.env_id = env_id
@@ -165,6 +176,9 @@ class ManipSpaceMjx(MjxEnv):
         if impl == 'jax':
             self.excluded_fixture_pairs = unreachable_fixture_pairs(self.mj_model)
             self.model = exclude_body_pairs(self.model, self.excluded_fixture_pairs)
+            if jax_broadphase_pairs is not None:
+                self.model = broadphase.with_box_broadphase(self.model, jax_broadphase_pairs)
+        self.jax_broadphase_pairs = jax_broadphase_pairs if impl == 'jax' else None
         self.n_substeps = int(round(u._control_timestep / u._model.opt.timestep))
         self.ik = DiffIK(u._ik._model)
 
@@ -218,11 +232,21 @@ class ManipSpaceMjx(MjxEnv):
         return d.replace(ctrl=ctrl)
 
     def physics(self, d, model=None):
-        """25 physics substeps (implicitfast, 2 ms) and the contact forces of mj_rnePostConstraint."""
+        """25 physics substeps (implicitfast, 2 ms) and the contact forces of mj_rnePostConstraint. Returns the
+        data and whether the box broad phase overflowed in a substep (each substep collides the state the
+        previous one left; the first one's was checked when it was made)."""
         model = self.model if model is None else model
-        step = physics.step if self.impl == 'jax' else mjx.step
-        d = jax.lax.fori_loop(0, self.n_substeps, lambda _, x: step(model, x), d)
-        return mjx.rne_postconstraint(model, d) if self.impl == 'jax' else d  # warp: inside each forward
+        if self.impl != 'jax':
+            d = jax.lax.fori_loop(0, self.n_substeps, lambda _, x: mjx.step(model, x), d)
+            return d, jnp.zeros((), bool)  # warp: rne_postconstraint inside each forward; its buffers flag overflows
+
+        def substep(_, carry):
+            d, over = carry
+            d = physics.step(model, d)
+            return d, over | broadphase.broadphase_overflow(model, d)
+
+        d, over = jax.lax.fori_loop(0, self.n_substeps, substep, (d, jnp.zeros((), bool)))
+        return mjx.rne_postconstraint(model, d), over
 
     # ------------------------------------------------------------------------------- observation
     def proprio_obs(self, d):
@@ -272,10 +296,10 @@ class ManipSpaceMjx(MjxEnv):
         pre_success = extras['success']
         pre_reward = jnp.sum(self.task_successes(d, extras)) - self.num_subtasks
         d = self.set_control(d, action)
-        d = self.physics(d, self.step_model(extras))
+        d, over = self.physics(d, self.step_model(extras))
         d, extras = self.post_physics(state.data, d, extras)
         post_ok = self.task_successes(d, extras)
-        extras = dict(extras, success=jnp.all(post_ok))
+        extras = dict(extras, success=jnp.all(post_ok), broadphase_overflow=extras['broadphase_overflow'] | over)
         if self.success_timing == 'pre':
             success, reward = pre_success, pre_reward
         else:

@@ -236,3 +236,15 @@ class SceneOraclePolicy(CubeOraclePolicy):
             oracle = self.others[i][kind]
         oracle.reset(ob, info)
         self.oracles[i] = oracle
+
+
+def task_oracle(port, task_index: int, episodes: int, noise: float = NOISE, seed: int = 0):
+    """The plan-oracle policy for `episodes` episodes of one task (0-based) of a cube or scene port: the task's
+    goals, CubeOraclePolicy or (scene) SceneOraclePolicy."""
+    t = slice(task_index, task_index + 1)
+    goals = port.task_goal_xyzs[t]
+    if not hasattr(port, 'task_goal_buttons'):
+        return CubeOraclePolicy(port.reference, goals, episodes, noise=noise, seed=seed)
+    goals = {'xyzs': goals, 'buttons': port.task_goal_buttons[t], 'drawer': port.task_goal_drawer[t],
+             'window': port.task_goal_window[t]}
+    return SceneOraclePolicy(port.reference, goals, episodes, noise=noise, seed=seed)

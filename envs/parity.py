@@ -132,7 +132,7 @@ def step_agreement(env, states: int, horizon: int, max_warmup: int, seed: int) -
             mismatch['reward'] = int((np.asarray(state.reward) != ref_rew[:, 0]).sum())
             mismatch['success'] = int((np.asarray(state.success) != ref_succ[:, 0]).sum())
             mismatch['terminated'] = int((np.asarray(state.terminated) != ref_term[:, 0]).sum())
-    env.check_buffers(env.buffer_overflows(state.data), states)
+    env.check_buffers(env.buffer_overflows(state), states)
     return {'states': states, 'one_step_max_abs_err': first, 'one_step_mismatches': mismatch, 'open_loop': curve}
 
 
@@ -247,13 +247,14 @@ def closed_loop_success(env_id: str, episodes: int, seed: int, workers: int | No
                         noises: tuple[float, ...] | None = None, cpu_envs: int = CPU_ENVS,
                         world_batch: int = 0, min_world_batch: int = 0, impl: str = 'jax', precision: str = 'float64',
                         tasks: tuple[int, ...] | None = None, cpu_model_edits: tuple[str, ...] = (),
-                        warp_buffers: dict | None = None) -> list[dict]:
+                        warp_buffers: dict | None = None, env_kwargs: dict | None = None) -> list[dict]:
     """Part 4 with OGBench's plan oracle, every task of env_id's dataset (or those numbered in `tasks`), both
     backends, one result per noise level. The MJX backend is built once; OGBench's side runs in chunks of at
     most `cpu_envs` environments (one task's episodes at a time): an OGBench manipulation env holds about
     230 MB, so the 1,000 episodes of five tasks at once would need 230 GB. `world_batch` > 0 steps the MJX
     worlds in groups of that size (`min_world_batch`: see MJXBackend.run); `impl` and `precision` choose the MJX
-    side's physics (MJXBackend), `warp_buffers` its MuJoCo Warp buffer sizes (MJXBackend's warp_* arguments).
+    side's physics (MJXBackend), `warp_buffers` its MuJoCo Warp buffer sizes (MJXBackend's warp_* arguments),
+    `env_kwargs` the port's constructor arguments (jax_broadphase_pairs).
     `cpu_model_edits` (envs.model_edits names) replaces the MJX side by OGBench's CPU env with those edits to
     its model, driven by the same oracle noise streams as the reference: an ablation that measures what the
     edits alone change, apart from MJX's colliders and solver; the rows then name that side 'edited'."""
@@ -282,7 +283,7 @@ def closed_loop_success(env_id: str, episodes: int, seed: int, workers: int | No
         print(f'[closed loop {time.perf_counter() - t_start:7.1f} s] {msg}', file=sys.stderr, flush=True)
 
     mjx_backend = MJXBackend(env_ids, episodes, impl=impl, precision=precision, world_batch=world_batch,
-                             min_world_batch=min_world_batch, **(warp_buffers or {}))
+                             min_world_batch=min_world_batch, env_kwargs=env_kwargs, **(warp_buffers or {}))
     phase(f'MJX backend built ({impl}, {len(env_ids)} tasks x {episodes} episodes)')
     env = mjx_backend.env
     task_index = mjx_backend.task_index
@@ -404,6 +405,10 @@ def main(argv=None) -> int:
                         'a run that overflows it stops with an error')
     p.add_argument('--warp-constraints-per-world', type=int, metavar='R',
                    help="--impl warp: constraint rows per world (default: the port's warp_constraints_per_world)")
+    p.add_argument('--jax-broadphase-pairs', type=int, metavar='K',
+                   help="cube and scene on impl='jax': pairs per collision-function group of the box broad phase "
+                        "(envs.broadphase; default: the port's, envs.manipspace.JAX_BROADPHASE_PAIRS); 0 collides "
+                        'every pair, as MJX does')
     p.add_argument('--seed', type=int, default=0)
     p.add_argument('--json', help='write the result here too')
     args = p.parse_args(argv)
@@ -412,8 +417,14 @@ def main(argv=None) -> int:
 
 
 def _run(args) -> int:
+    env_kwargs = {}
+    if args.jax_broadphase_pairs is not None:
+        if args.impl != 'jax' or not args.env_id.startswith(('cube-', 'scene-')):
+            print('error: --jax-broadphase-pairs is for cube and scene ports on --impl jax', file=sys.stderr)
+            return 2
+        env_kwargs['jax_broadphase_pairs'] = args.jax_broadphase_pairs or None
     try:
-        env = registry.make(args.env_id, impl=args.impl)
+        env = registry.make(args.env_id, impl=args.impl, **env_kwargs)
     except registry.UnknownEnvError as e:
         print(f'error: {e}', file=sys.stderr)
         return 2
@@ -426,6 +437,8 @@ def _run(args) -> int:
            'seed': args.seed}  # runs of other seeds are independent samples (envs.parity_record pools them)
     if args.env_id.startswith(('cube-', 'scene-')):  # which version of the JAX model (docs/parity.md finding 31)
         out['mjx_model_edits'] = model_edits.recorded(args.impl)
+    if getattr(env, 'jax_broadphase_pairs', None) or env_kwargs:  # None: every pair collided (envs.broadphase)
+        out['jax_broadphase_pairs'] = env.jax_broadphase_pairs
     if args.impl == 'warp':  # its buffer sizes (a run that overflowed them stopped with PhysicsOverflowError)
         out['warp_buffers'] = {'contacts_per_world': env.warp_contacts_per_world,
                                'constraints_per_world': env.warp_constraints_per_world}
@@ -460,7 +473,7 @@ def _run(args) -> int:
                                                  world_batch=rollout_batch, min_world_batch=args.rollout_batch_min,
                                                  impl=args.impl, precision=args.precision,
                                                  tasks=args.tasks, cpu_model_edits=tuple(args.cpu_model_edits),
-                                                 warp_buffers=warp_buffers)
+                                                 warp_buffers=warp_buffers, env_kwargs=env_kwargs)
         for res in out['closed_loop']:
             b = res['sides'][1]
             print(f"closed loop ({res['policy']}, {args.closed_loop} episodes per task, seconds {res['seconds']}"

@@ -56,6 +56,8 @@ from mujoco.mjx._src import solver as _mjx_solver
 from mujoco.mjx._src import support as _mjx_support
 from mujoco.mjx._src.collision_types import GeomInfo as _GeomInfo
 
+from envs import broadphase  # noqa: F401  (MJX's collision driver with the box broad phase for marked models)
+
 
 def implicit_damping(m, d):
     """d qfrc / d qvel as C MuJoCo's implicitfast builds it: the diagonal of the affine-bias and affine-gain

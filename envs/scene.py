@@ -17,6 +17,7 @@ import numpy as np
 from mujoco import mjx
 
 from envs.cube import GOAL_TOLERANCE, CubeMjx, z_quat
+from envs.manipspace import JAX_BROADPHASE_PAIRS
 from envs.interface import EnvState
 
 LOCKED_DAMPING, FREE_DAMPING = 1e6, 2.0  # OGBench's _apply_button_states
@@ -41,8 +42,9 @@ def lock_damping(states):
 class SceneMjx(CubeMjx):
     num_buttons = 2
 
-    def __init__(self, env_id: str, impl: str = 'jax', success_timing: str = 'pre'):
-        super().__init__(env_id, impl, success_timing)
+    def __init__(self, env_id: str, impl: str = 'jax', success_timing: str = 'pre',
+                 jax_broadphase_pairs: int | None = JAX_BROADPHASE_PAIRS):
+        super().__init__(env_id, impl, success_timing, jax_broadphase_pairs)
         u = self.reference.unwrapped
         m = u._model
         self.num_subtasks = 5  # cube, two buttons, drawer, window

@@ -31,14 +31,15 @@ class MJXBackend:
     def __init__(self, env_ids: list[str], episodes: int, impl: str = 'jax', max_steps: int | None = None,
                  precision: str | None = None, chunk_steps: int = 25, progress: bool = True, world_batch: int = 0,
                  min_world_batch: int = 0, warp_contacts_per_world: int | None = None,
-                 warp_constraints_per_world: int | None = None):
+                 warp_constraints_per_world: int | None = None, env_kwargs: dict | None = None):
         """env_ids: one OGBench singletask id per member (one dataset); `max_steps` shortens the time limit
         (tests only; results then differ from OGBench's protocol). `precision` defaults to the impl's: float64
         for 'jax', float32 for 'warp' (the only one MuJoCo Warp has). `chunk_steps` control steps run per device
         call (see `_programs`). `world_batch` > 0 steps `run`'s worlds in groups of that size, and
         `min_world_batch` lets `run` halve a last group down to that size as its episodes end (see `run`).
         `warp_contacts_per_world` and `warp_constraints_per_world` override the env's MuJoCo Warp buffer sizes
-        (envs.interface.MjxEnv); a rollout that overflows them raises envs.interface.PhysicsOverflowError."""
+        (envs.interface.MjxEnv); a rollout that overflows them raises envs.interface.PhysicsOverflowError.
+        `env_kwargs` go to the port's constructor (registry.make), e.g. jax_broadphase_pairs."""
         from envs import registry
 
         precision = precision or ('float32' if impl == 'warp' else 'float64')
@@ -55,7 +56,7 @@ class MJXBackend:
             if not registry.has_port(env_id):
                 registry.make(env_id)  # raises UnknownEnvError, which lists the ports
         with self._precision():
-            self.env = registry.make(env_ids[0], impl=impl)
+            self.env = registry.make(env_ids[0], impl=impl, **(env_kwargs or {}))
         own = {env_ids[0]: self.env.task_id}
         for env_id in set(env_ids) - set(own):
             own[env_id] = registry.task_number(env_id) or registry.make(env_id, impl=impl).task_id
@@ -181,7 +182,7 @@ class MJXBackend:
                     obs[s[own]] = o[own]
                     success[s[own]] = np.asarray(c[2]).reshape(-1)[own]
                     length[s[own]] = np.asarray(c[3]).reshape(-1)[own]
-                    overflow[s[own]] = self.env.buffer_overflows(c[0].data).reshape(-1)[own]
+                    overflow[s[own]] = self.env.buffer_overflows(c[0]).reshape(-1)[own]
                     peak = max(peak, self.env.contacts_in_buffer(c[0].data) / len(s))
                 return [np.asarray(c[1]).reshape(-1) & (s >= 0) for c, s in zip(carries, slots)]
 
@@ -258,7 +259,7 @@ class MJXBackend:
                     if remaining == 0:
                         break
             success, length = np.asarray(carry[2]).astype(np.float32), np.asarray(carry[3])
-            self.env.check_buffers(self.env.buffer_overflows(carry[0].data), total)
+            self.env.check_buffers(self.env.buffer_overflows(carry[0]), total)
         return [{'success': success[i], 'length': length[i]} for i in range(len(policies))]
 
     def close(self) -> None:
