@@ -29,12 +29,10 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     warnings.filterwarnings('ignore')
     import jax
-    import mujoco
 
     jax.config.update('jax_enable_x64', True)
     from envs import broadphase, model_edits, registry
-    from envs.oracles import task_oracle
-    from vgfm_mjx.evaluation.cpu_worker import make_ogbench_env
+    from envs.oracles import run_oracle_episodes
 
     env_id = args.env_id
     if not env_id.startswith(('cube-', 'scene-')) or registry.task_number(env_id) is None:
@@ -44,41 +42,25 @@ def main(argv=None) -> int:
     names = broadphase.culled_groups(port.model, d0)
     counts_of = jax.jit(jax.vmap(lambda xpos, xmat: broadphase.candidate_counts(
         port.model, d0.replace(geom_xpos=xpos, geom_xmat=xmat))))
-
-    envs = [make_ogbench_env(env_id) for _ in range(args.episodes)]
-    obs = []
-    for i, e in enumerate(envs):
-        e.reset(seed=0)
-        model_edits.apply(e.unwrapped._model)
-        obs.append(e.reset(seed=1000 * args.seed + i)[0])
-    m = envs[0].unwrapped._model
-    if not (np.array_equal(m.geom_type, port.mj_model.geom_type) and np.allclose(m.geom_aabb, port.mj_model.geom_aabb)):
-        raise SystemExit('the edited OGBench model and the port\'s model differ in their geoms')
     poses = []  # (geom_xpos, geom_xmat) of every substep of the current control step
+    hist = [collections.Counter() for _ in names]
 
-    def record(_m, d):
+    def record(m, d):
+        if not poses and not (np.array_equal(m.geom_type, port.mj_model.geom_type)
+                              and np.allclose(m.geom_aabb, port.mj_model.geom_aabb)):
+            raise SystemExit("the edited OGBench model and the port's model differ in their geoms")
         poses.append((d.geom_xpos.copy(), d.geom_xmat.reshape(-1, 3, 3).copy()))
 
-    hist = [collections.Counter() for _ in names]
-    policy = task_oracle(port, registry.task_number(env_id) - 1, args.episodes, noise=args.noise, seed=args.seed)
-    active = np.ones(args.episodes, bool)
-    success, length = np.zeros(args.episodes, bool), np.zeros(args.episodes, int)
-    obs = np.stack(obs)
-    mujoco.set_mjcb_control(record)
-    try:
-        while active.any():
-            actions = policy(obs[None])[0]
-            for i in np.flatnonzero(active):
-                ob, _, terminated, truncated, info = envs[i].step(actions[i])
-                obs[i], length[i], success[i] = ob, length[i] + 1, success[i] or info['success']
-                active[i] = not (terminated or truncated)
-            xpos, xmat = (np.stack(x) for x in zip(*poses))
-            poses.clear()
-            for row in np.asarray(counts_of(xpos, xmat)):
-                for j, c in enumerate(row):
-                    hist[j][int(c)] += 1
-    finally:
-        mujoco.set_mjcb_control(None)
+    def count(_, env):
+        xpos, xmat = (np.stack(x) for x in zip(*poses))
+        poses.clear()
+        for row in np.asarray(counts_of(xpos, xmat)):
+            for j, c in enumerate(row):
+                hist[j][int(c)] += 1
+
+    success, length = run_oracle_episodes(port, [1000 * args.seed + i for i in range(args.episodes)], noise=args.noise,
+                                          seed=args.seed, edits=model_edits.JAX_EDITS, after_step=count,
+                                          substep_callback=record)
     k = port.jax_broadphase_pairs
     groups = {name: {'max': max(h), 'substeps_over_k': sum(n for c, n in h.items() if c > k),
                      'histogram': {str(c): n for c, n in sorted(h.items())}} for name, h in zip(names, hist)}

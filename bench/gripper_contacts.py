@@ -28,44 +28,30 @@ def main(argv=None) -> int:
     p.add_argument('--json')
     args = p.parse_args(argv)
     warnings.filterwarnings('ignore')
-    from envs import model_edits, registry
-    from envs.oracles import task_oracle
-    from vgfm_mjx.evaluation.cpu_worker import make_ogbench_env
+    from envs import registry
+    from envs.oracles import run_oracle_episodes
 
     env_id = args.env_id
     if not env_id.startswith(('cube-', 'scene-')) or registry.task_number(env_id) is None:
         raise SystemExit(f'{env_id}: give a cube or scene singletask id with its task, e.g. scene-play-singletask-task5-v0')
     port = registry.make(env_id)  # only for the task goals and the oracles' reference env
-    envs = [make_ogbench_env(env_id) for _ in range(args.episodes)]
-    obs = []
-    for i, e in enumerate(envs):
-        e.reset(seed=0)
-        if args.edits:
-            model_edits.apply(e.unwrapped._model, tuple(args.edits))
-        obs.append(e.reset(seed=1000 + i)[0])
-    m = envs[0].unwrapped._model
+    m = port.reference.unwrapped._model  # geom ids and names: the edits keep both
     robot = np.array([m.body(b).name.startswith('ur5e/') for b in m.geom_bodyid])
     link = {g: m.body(m.geom_bodyid[g]).name.split('/')[-1] for g in range(m.ngeom)
             if 'robotiq' in m.body(m.geom_bodyid[g]).name and 'pad' not in m.body(m.geom_bodyid[g]).name}
-    policy = task_oracle(port, registry.task_number(env_id) - 1, args.episodes, noise=args.noise, seed=args.seed)
     steps = collections.Counter()
-    active = np.ones(args.episodes, bool)
-    success = np.zeros(args.episodes, bool)
-    length = np.zeros(args.episodes, int)
-    obs = np.stack(obs)
-    while active.any():
-        actions = policy(obs[None])[0]
-        for i in np.flatnonzero(active):
-            ob, _, terminated, truncated, info = envs[i].step(actions[i])
-            obs[i], length[i], success[i] = ob, length[i] + 1, success[i] or info['success']
-            active[i] = not (terminated or truncated)
-            d = envs[i].unwrapped._data
-            touching = set()
-            for c in d.contact[:d.ncon]:
-                for a, b in ((c.geom1, c.geom2), (c.geom2, c.geom1)):
-                    if a in link and not robot[b]:
-                        touching.add(f'{link[a]} | {m.geom(b).name or f"geom {b}"} ({m.body(m.geom_bodyid[b]).name})')
-            steps.update(touching)
+
+    def count_touching(_, env):
+        d = env.unwrapped._data
+        touching = set()
+        for c in d.contact[:d.ncon]:
+            for a, b in ((c.geom1, c.geom2), (c.geom2, c.geom1)):
+                if a in link and not robot[b]:
+                    touching.add(f'{link[a]} | {m.geom(b).name or f"geom {b}"} ({m.body(m.geom_bodyid[b]).name})')
+        steps.update(touching)
+
+    success, length = run_oracle_episodes(port, [1000 + i for i in range(args.episodes)], noise=args.noise,
+                                          seed=args.seed, edits=args.edits, after_step=count_touching)
     out = {'env_id': env_id, 'edits': args.edits, 'episodes': args.episodes, 'noise': args.noise,
            'success': float(success.mean()), 'mean_length': float(length.mean()),
            'contact_steps': dict(steps.most_common(args.top))}

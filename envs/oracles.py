@@ -248,3 +248,39 @@ def task_oracle(port, task_index: int, episodes: int, noise: float = NOISE, seed
     goals = {'xyzs': goals, 'buttons': port.task_goal_buttons[t], 'drawer': port.task_goal_drawer[t],
              'window': port.task_goal_window[t]}
     return SceneOraclePolicy(port.reference, goals, episodes, noise=noise, seed=seed)
+
+
+def run_oracle_episodes(port, start_seeds, noise: float = NOISE, seed: int = 0, edits=(), after_step=None,
+                        substep_callback=None):
+    """One episode per start seed of OGBench's own env for the port's task (C MuJoCo; with the envs.model_edits
+    `edits` applied after its first reset), driven by the task's plan oracle. `after_step(i, env)` is called
+    after each step of episode i, `substep_callback(m, d)` in every physics substep of the steps (MuJoCo's
+    mjcb_control, after collision detection). Returns (success, length) arrays."""
+    import mujoco
+
+    from envs import model_edits
+    from envs.manipspace import make_ogbench_env
+
+    envs = [make_ogbench_env(port.env_id) for _ in start_seeds]
+    obs = []
+    for e, s in zip(envs, start_seeds):
+        if edits:
+            model_edits.apply(e.unwrapped._model, tuple(edits))
+        obs.append(e.reset(seed=int(s))[0])
+    n = len(envs)
+    policy = task_oracle(port, port.task_id - 1, n, noise=noise, seed=seed)
+    active, success, length = np.ones(n, bool), np.zeros(n, bool), np.zeros(n, int)
+    obs = np.stack(obs)
+    mujoco.set_mjcb_control(substep_callback)
+    try:
+        while active.any():
+            actions = policy(obs[None])[0]
+            for i in np.flatnonzero(active):
+                ob, _, terminated, truncated, info = envs[i].step(actions[i])
+                obs[i], length[i], success[i] = ob, length[i] + 1, success[i] or info['success']
+                active[i] = not (terminated or truncated)
+                if after_step is not None:
+                    after_step(i, envs[i])
+    finally:
+        mujoco.set_mjcb_control(None)
+    return success, length
