@@ -233,8 +233,8 @@ class ManipSpaceMjx(MjxEnv):
 
     def physics(self, d, model=None):
         """25 physics substeps (implicitfast, 2 ms) and the contact forces of mj_rnePostConstraint. Returns the
-        data and whether the box broad phase overflowed in a substep (each substep collides the state the
-        previous one left; the first one's was checked when it was made)."""
+        data and whether the box broad phase overflowed in a substep: after a step the data still hold the geom
+        poses its collision detection used (integration changes qpos only), so each substep is checked on them."""
         model = self.model if model is None else model
         if self.impl != 'jax':
             d = jax.lax.fori_loop(0, self.n_substeps, lambda _, x: mjx.step(model, x), d)
