@@ -95,26 +95,28 @@ def test_culled_collision_gives_mjx_s_contacts_and_flags_too_many_pairs_in_reach
 
 
 def test_port_state_carries_the_overflow_and_evaluation_stops_on_it():
-    """A cube port with one pair per group: a state with the cube on a finger pad (the pad and the fingertip's
-    boxes within reach) is flagged at once, `buffer_overflows` reports it and `check_buffers` raises with a message
-    that says what to do."""
+    """A cube port with one pair per group: with the arm at home and the cube on the table nothing is flagged; with
+    the cube on a finger pad (the pad and the fingertip's boxes within reach) the state is flagged at once,
+    `buffer_overflows` reports it and `check_buffers` raises with a message that says what to do."""
     from envs import registry
 
     with jax.enable_x64(True):
         env = registry.make('cube-single-play-singletask-task2-v0', impl='jax', jax_broadphase_pairs=1)
-        state = env.reset(jax.random.PRNGKey(0))
-        assert not bool(state.extras['broadphase_overflow'])
         m = env.mj_model
         pads = [g for g in range(m.ngeom) if 'pad' in m.body(m.geom_bodyid[g]).name and m.geom_contype[g]]
+        home = np.asarray(env.qpos0, np.float64).copy()
+        home[env.arm_qpos] = env.home_qpos
+        d = mujoco.MjData(m)
+        d.qpos[:] = home
+        mujoco.mj_kinematics(m, d)
         cube = int(env.cube_qpos[0])
-        d = state.data
-        qpos = d.qpos.at[cube:cube + 3].set(d.geom_xpos[pads[0]])
-        d = env.new_data(qpos)
-        assert int(np.max(broadphase.candidate_counts(env.model, d))) >= 2
-        flagged = env.initial_state(d, {k: v for k, v in state.extras.items() if k != 'broadphase_overflow'})
-        assert bool(flagged.extras['broadphase_overflow'])
-        bits = env.buffer_overflows(jax.tree.map(lambda x: x[None], flagged))
-        assert bits.tolist() == [BROADPHASE_OVERFLOW]
+        on_pad = home.copy()
+        on_pad[cube:cube + 3] = d.geom_xpos[pads[0]]
+        extras = {'goal_xyzs': jnp.asarray(env.task_goal_xyzs[1]), 'success': jnp.zeros((), bool)}
+        states = jax.jit(jax.vmap(lambda q: env.initial_state(env.new_data(q), extras)))(jnp.asarray([home, on_pad]))
+        assert np.asarray(states.extras['broadphase_overflow']).tolist() == [False, True]
+        bits = env.buffer_overflows(states)
+        assert bits.tolist() == [0, BROADPHASE_OVERFLOW]
         with pytest.raises(PhysicsOverflowError, match='box broad phase found more than 1 geom pairs'):
-            env.check_buffers(bits, 1)
-        env.check_buffers(env.buffer_overflows(jax.tree.map(lambda x: x[None], state)), 1)  # no overflow: passes
+            env.check_buffers(bits, 2)
+        env.check_buffers(bits[:1], 1)  # no overflow: passes
