@@ -437,7 +437,7 @@ def _run(args) -> int:
            'seed': args.seed}  # runs of other seeds are independent samples (envs.parity_record pools them)
     if args.env_id.startswith(('cube-', 'scene-')):  # which version of the JAX model (docs/parity.md finding 31)
         out['mjx_model_edits'] = model_edits.recorded(args.impl)
-    if getattr(env, 'jax_broadphase_pairs', None) or env_kwargs:  # None: every pair collided (envs.broadphase)
+    if args.impl == 'jax' and hasattr(env, 'jax_broadphase_pairs'):  # None: every pair collided (envs.broadphase)
         out['jax_broadphase_pairs'] = env.jax_broadphase_pairs
     if args.impl == 'warp':  # its buffer sizes (a run that overflowed them stopped with PhysicsOverflowError)
         out['warp_buffers'] = {'contacts_per_world': env.warp_contacts_per_world,
