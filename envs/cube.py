@@ -82,8 +82,7 @@ class CubeMjx(ManipSpaceMjx):
         U(+-1 cm) xy noise and a uniform yaw; the task's cube goals."""
         dtype = jnp.zeros(()).dtype
         k_arm, k_xy, k_yaw = jax.random.split(key, 3)
-        qpos = jnp.asarray(self.qpos0, dtype).at[self.arm_qpos].set(jnp.asarray(self.home_qpos, dtype))
-        qpos = qpos.at[self.arm_qpos].set(self.initialize_arm(k_arm, dtype))
+        qpos = jnp.asarray(self.qpos0, dtype).at[self.arm_qpos].set(self.initialize_arm(k_arm, dtype))
         xy_noise = jax.random.uniform(k_xy, (self.num_cubes, 2), dtype, -0.01, 0.01)
         yaws = jax.random.uniform(k_yaw, (self.num_cubes,), dtype, 0.0, 2 * jnp.pi)
         xyz = jnp.asarray(self.task_init_xyzs, dtype)[task_index].at[:, :2].add(xy_noise)
