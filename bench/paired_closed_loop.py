@@ -49,14 +49,16 @@ def cube_positions(port) -> np.ndarray:
                            for i in range(port.num_cubes)])
 
 
-def cube_port(env_id: str, impl: str, batch: int):
-    """The MJX port of a cube singletask id and its task number (an id without its task, or another family,
-    stops with a message); call it inside the precision context the port runs in."""
+def cube_port(env_id: str, impl: str, batch: int, families: tuple[str, ...] = ('cube',)):
+    """The MJX port of a singletask id of one of `families` (cube; replay_port_starts.py also takes scene) and its
+    task number (an id without its task, or another family, stops with a message); call it inside the precision
+    context the port runs in."""
     from envs import registry
 
     task = registry.task_number(env_id)
-    if not env_id.startswith('cube-') or task is None:
-        raise SystemExit(f'{env_id}: give a cube singletask id with its task, e.g. cube-double-play-singletask-task4-v0')
+    if not env_id.startswith(tuple(f'{f}-' for f in families)) or task is None:
+        raise SystemExit(f"{env_id}: give a {' or '.join(families)} singletask id with its task, "
+                         f"e.g. {families[-1]}-{'double-' if families[-1] == 'cube' else ''}play-singletask-task4-v0")
     port = registry.make(env_id, impl=impl)
     port.size_for_batch(batch)
     return port, task
@@ -116,11 +118,12 @@ def perturbed_start(ref, port, eps: float, rng: np.random.Generator) -> np.ndarr
 
 def run_ogbench(ref, ob, goals, start_seed: int, noise: float, seed: int, max_steps: int, snapshot=None):
     """One OGBench episode from ref just reset with start_seed (its observation ob), with the oracle's noise
-    stream of that episode. With snapshot (the port's reference_arrays), also the state before every step, with
-    the control OGBench's controller set in that step under 'step_ctrl', and the action taken there."""
-    from envs.oracles import CubeOraclePolicy
+    stream of that episode (goals as envs.oracles.task_goals gives them: cube's array or scene's dict). With
+    snapshot (the port's reference_arrays), also the state before every step, with the control OGBench's
+    controller set in that step under 'step_ctrl', and the action taken there."""
+    from envs.oracles import oracle_policy
 
-    policy = CubeOraclePolicy(ref, goals, 1, noise=noise, seed=seed, episode_seeds=[[start_seed]])
+    policy = oracle_policy(ref, goals, 1, noise=noise, seed=seed, episode_seeds=[[start_seed]])
     trace, states, actions, success, t = [ob.copy()], [], [], False, 0
     for t in range(1, max_steps + 1):
         action = policy(ob.astype(np.float32)[None, None])[0, 0]

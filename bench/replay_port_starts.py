@@ -12,8 +12,9 @@ OGBench's env to that state (qpos, qvel, ctrl and the solver's warm start as the
 runs OGBench's plan oracle with the episode's noise stream. With `--record` (that run's envs.parity JSON) each
 episode is paired with the MJX side's recorded result from the same start and noise: equal lengths and
 discordant long episodes say whether the port's misses are the starts' or the physics'. No MJX rollout runs, so
-a 200-episode replay takes minutes on one CPU core. cube-single and cube-double; the port's reset in float64
-(impl='jax') or float32 (impl='warp') as the record's side ran it.
+a 200-episode replay takes minutes on one CPU core. cube-single, cube-double and scene (its four plan oracles
+sequenced as in envs.parity; OGBench's set_state also takes the port's button states, which set its locks); the
+port's reset in float64 (impl='jax') or float32 (impl='warp') as the record's side ran it.
 """
 
 from __future__ import annotations
@@ -35,9 +36,12 @@ def port_start(reset, task: int, seed: int):
     import jax
 
     state = reset(jax.random.PRNGKey(np.uint32(seed)), task - 1)
-    return {'qpos': np.asarray(state.data.qpos, np.float64), 'qvel': np.asarray(state.data.qvel, np.float64),
-            'ctrl': np.asarray(state.data.ctrl, np.float64), 'qacc_warmstart': np.asarray(state.data.qacc_warmstart, np.float64),
-            'obs': np.asarray(state.obs, np.float64)}
+    start = {'qpos': np.asarray(state.data.qpos, np.float64), 'qvel': np.asarray(state.data.qvel, np.float64),
+             'ctrl': np.asarray(state.data.ctrl, np.float64), 'qacc_warmstart': np.asarray(state.data.qacc_warmstart, np.float64),
+             'obs': np.asarray(state.obs, np.float64)}
+    if 'button_states' in state.extras:  # scene
+        start['button_states'] = np.asarray(state.extras['button_states'], np.int64)
+    return start
 
 
 def ogbench_at(ref, start: dict, seed: int) -> np.ndarray:
@@ -47,7 +51,8 @@ def ogbench_at(ref, start: dict, seed: int) -> np.ndarray:
     d = ref.unwrapped._data
     d.ctrl[:] = start['ctrl']
     d.qacc_warmstart[:] = start['qacc_warmstart']
-    ref.unwrapped.set_state(start['qpos'], start['qvel'])  # and mj_forward
+    buttons = (start['button_states'],) if 'button_states' in start else ()  # scene: its locks follow them
+    ref.unwrapped.set_state(start['qpos'], start['qvel'], *buttons)  # and mj_forward
     return ref.unwrapped.compute_observation()
 
 
@@ -80,13 +85,14 @@ def main(argv=None) -> int:
     warnings.filterwarnings('ignore')
     import jax
 
+    from envs.oracles import task_goals
     from vgfm_mjx.evaluation import episode_seeds
 
     with jax.enable_x64(args.impl == 'jax'):
-        port, task = cube_port(args.env_id, args.impl, 1)
+        port, task = cube_port(args.env_id, args.impl, 1, families=('cube', 'scene'))
         ref = port.reference
         reset = jax.jit(port.reset_task)
-        goals = port.task_goal_xyzs[task - 1:task]
+        goals = task_goals(port, task - 1)
         seeds = episode_seeds([task - 1], args.episodes, eval_round=args.seed)[0]
         max_steps = int(port.max_episode_steps)
         t0 = time.perf_counter()

@@ -238,16 +238,25 @@ class SceneOraclePolicy(CubeOraclePolicy):
         self.oracles[i] = oracle
 
 
-def task_oracle(port, task_index: int, episodes: int, noise: float = NOISE, seed: int = 0):
-    """The plan-oracle policy for `episodes` episodes of one task (0-based) of a cube or scene port: the task's
-    goals, CubeOraclePolicy or (scene) SceneOraclePolicy."""
+def task_goals(port, task_index: int):
+    """One task's (0-based) goals for one member, as the oracle policies take them: the cube goals (1, cubes, 3)
+    of a cube port, a dict of cube, button, drawer and window goals for scene."""
     t = slice(task_index, task_index + 1)
     goals = port.task_goal_xyzs[t]
     if not hasattr(port, 'task_goal_buttons'):
-        return CubeOraclePolicy(port.reference, goals, episodes, noise=noise, seed=seed)
-    goals = {'xyzs': goals, 'buttons': port.task_goal_buttons[t], 'drawer': port.task_goal_drawer[t],
-             'window': port.task_goal_window[t]}
-    return SceneOraclePolicy(port.reference, goals, episodes, noise=noise, seed=seed)
+        return goals
+    return {'xyzs': goals, 'buttons': port.task_goal_buttons[t], 'drawer': port.task_goal_drawer[t],
+            'window': port.task_goal_window[t]}
+
+
+def oracle_policy(ref_env, goals, episodes: int, **kw):
+    """CubeOraclePolicy, or SceneOraclePolicy for scene's goals (a dict, see `task_goals`)."""
+    return (SceneOraclePolicy if isinstance(goals, dict) else CubeOraclePolicy)(ref_env, goals, episodes, **kw)
+
+
+def task_oracle(port, task_index: int, episodes: int, noise: float = NOISE, seed: int = 0):
+    """The plan-oracle policy for `episodes` episodes of one task (0-based) of a cube or scene port."""
+    return oracle_policy(port.reference, task_goals(port, task_index), episodes, noise=noise, seed=seed)
 
 
 def run_oracle_episodes(port, start_seeds, noise: float = NOISE, seed: int = 0, edits=(), after_step=None,

@@ -128,10 +128,11 @@ def test_oracle_one_step_edits_only_steps_c_mujoco_on_the_chosen_model(tmp_path)
 
 
 @pytest.mark.slow
-def test_replay_port_starts_puts_ogbench_at_the_ports_reset(tmp_path):
+@pytest.mark.parametrize('env_id', ['cube-single-play-singletask-task4-v0', 'scene-play-singletask-task3-v0'])
+def test_replay_port_starts_puts_ogbench_at_the_ports_reset(tmp_path, env_id):
     """bench/replay_port_starts.py: OGBench's env moved to the port's reset of an episode seed observes what the
-    port observes there (the copy is exact, not a re-draw: another seed's start differs), and a record with
-    another episode count stops with the count to pass."""
+    port observes there (the copy is exact, not a re-draw: another seed's start differs; scene: with its button
+    states, drawer and window), and a record with another episode count stops with the count to pass."""
     import json
     import pathlib
     import sys
@@ -143,17 +144,22 @@ def test_replay_port_starts_puts_ogbench_at_the_ports_reset(tmp_path):
     from envs import registry
 
     with jax.enable_x64(True):
-        port = registry.make('cube-single-play-singletask-task4-v0')
+        port = registry.make(env_id)
         reset = jax.jit(port.reset_task)
-        starts = [rps.port_start(reset, 4, s) for s in (11, 12)]
+        starts = [rps.port_start(reset, registry.task_number(env_id), s) for s in (11, 12)]
         for s, start in zip((11, 12), starts):
             ob = rps.ogbench_at(port.reference, start, s)
             assert np.abs(ob - start['obs']).max() < 1e-9
+            if 'button_states' in start:  # task 3 starts with [1, 0]: OGBench's locks follow the port's buttons
+                from envs.scene import lock_damping
+
+                damping = port.reference.unwrapped._model.dof_damping[[port.drawer_dof, port.window_dof]]
+                np.testing.assert_allclose(damping, np.asarray(lock_damping(start['button_states'])))
         assert np.abs(starts[0]['obs'] - starts[1]['obs']).max() > 1e-3
     rec = tmp_path / 'rec.json'
-    rows = [{'env_id': 'cube-single-play-singletask-task4-v0',
+    rows = [{'env_id': env_id,
              'per_episode': {side: {'success': [1, 1], 'length': [64, 70]} for side in ('cpu', 'mjx')}}]
     rec.write_text(json.dumps({'seed': 0, 'closed_loop': [{'policy': 'oracle', 'tasks': rows}]}))
     with pytest.raises(SystemExit, match='pass --episodes 2'):
-        rps.recorded_episodes(str(rec), 'cube-single-play-singletask-task4-v0', 3)
-    assert rps.recorded_episodes(str(rec), 'cube-single-play-singletask-task4-v0', 2)['mjx']['length'] == [64, 70]
+        rps.recorded_episodes(str(rec), env_id, 3)
+    assert rps.recorded_episodes(str(rec), env_id, 2)['mjx']['length'] == [64, 70]
