@@ -58,7 +58,7 @@ def cube_port(env_id: str, impl: str, batch: int, families: tuple[str, ...] = ('
     task = registry.task_number(env_id)
     if not env_id.startswith(tuple(f'{f}-' for f in families)) or task is None:
         raise SystemExit(f"{env_id}: give a {' or '.join(families)} singletask id with its task, "
-                         f"e.g. {families[-1]}-{'double-' if families[-1] == 'cube' else ''}play-singletask-task4-v0")
+                         'e.g. cube-double-play-singletask-task4-v0')
     port = registry.make(env_id, impl=impl)
     port.size_for_batch(batch)
     return port, task
@@ -176,7 +176,8 @@ def run_port(port, starts: dict, goals, start_seeds, noise: float, seed: int, ma
 
 def episode_arguments(p: argparse.ArgumentParser, episodes: int) -> None:
     """The arguments that choose the oracle's episodes and the port (shared with oracle_one_step.py)."""
-    p.add_argument('env_id', help='a cube singletask id, e.g. cube-double-play-singletask-task4-v0')
+    p.add_argument('env_id', help='a cube singletask id (replay_port_starts.py: or scene), e.g. '
+                   'cube-double-play-singletask-task4-v0')
     p.add_argument('--episodes', type=int, default=episodes)
     p.add_argument('--seed', type=int, default=0, help="as envs.parity's --seed: the episodes' start and noise seeds")
     p.add_argument('--noise', type=float, default=0.1, help="plan-oracle noise (OGBench's data collection: 0.1)")
