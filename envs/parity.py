@@ -33,6 +33,7 @@ from mujoco import mjx
 
 from envs import model_edits, registry
 from envs.parity_record import mean_gap_z, success_gap
+from vgfm_mjx import compile_cache
 
 CPU_ENVS = 100  # --closed-loop: OGBench envs alive at once (about 230 MB each for manipulation: 23 GB)
 
@@ -409,9 +410,15 @@ def main(argv=None) -> int:
                    help="cube and scene on impl='jax': pairs per collision-function group of the box broad phase "
                         "(envs.broadphase; default: the port's, envs.manipspace.JAX_BROADPHASE_PAIRS); 0 collides "
                         'every pair, as MJX does')
+    p.add_argument('--compile-cache', default=compile_cache.DEFAULT_DIR, metavar='DIR',
+                   help="--impl jax: JAX's persistent compilation cache, so that later runs with the same model and "
+                        "batch sizes skip XLA's compile (vgfm_mjx.compile_cache; default %(default)s; 'off' disables "
+                        'it). Never used with --impl warp')
     p.add_argument('--seed', type=int, default=0)
     p.add_argument('--json', help='write the result here too')
     args = p.parse_args(argv)
+    if args.impl == 'jax':  # Warp's FFI calls carry per-process ids, so its programs must not be cached
+        compile_cache.enable(args.compile_cache)
     with jax.enable_x64(args.precision == 'float64'):
         return _run(args)
 
