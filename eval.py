@@ -14,6 +14,7 @@ import sys
 
 os.environ.setdefault('MUJOCO_GL', 'egl')
 
+from vgfm_mjx import compile_cache  # noqa: E402
 from vgfm_mjx.cli import fail  # noqa: E402
 
 
@@ -31,6 +32,7 @@ def main(argv=None) -> int:
                    help="mjx backend: MJX-JAX in float64 or MuJoCo Warp in float32 (pip install -e '.[warp]'; "
                         "docs/parity.md); auto: Warp on a GPU where warp-lang is installed; default: the run's setting")
     p.add_argument('--out-dir', help='where to write results (default: a new folder under RUN_DIR/eval/)')
+    compile_cache.add_argument(p)
     args = p.parse_args(argv)
 
     from vgfm_mjx.checkpointing import CheckpointError
@@ -44,6 +46,7 @@ def main(argv=None) -> int:
             raise ValueError('--flow-steps values must be >= 1')
         if args.out_dir and os.path.exists(args.out_dir):
             raise ValueError(f'--out-dir {args.out_dir!r} exists; choose a new folder (nothing is overwritten)')
+        _enable_compile_cache(args)
         result = sweep(args.run_dir, args.flow_steps, args.checkpoint, args.episodes, args.eval_backend,
                        args.eval_workers, args.out_dir, args.eval_max_envs, args.eval_mjx_impl)
     except (ValueError, CheckpointError, PhysicsOverflowError) as e:
@@ -51,6 +54,22 @@ def main(argv=None) -> int:
     print(format_table(result))
     print(f"results and plots: {result['out_dir']}")
     return 0
+
+
+def _enable_compile_cache(args) -> None:
+    """The cache for this process, decided from the run's saved config and the options given (before anything
+    compiles: JAX decides once, at the first compile)."""
+    import json
+
+    from vgfm_mjx.runner import CONFIG_FILE
+
+    path = os.path.join(args.run_dir, CONFIG_FILE)
+    if not os.path.exists(path):
+        return  # sweep() says what is missing
+    with open(path) as f:
+        cfg = json.load(f)
+    compile_cache.enable_unless_warp(args.compile_cache, args.eval_backend or cfg['eval_backend'], cfg['env_id'],
+                                     args.eval_mjx_impl or cfg['eval_mjx_impl'])
 
 
 if __name__ == '__main__':

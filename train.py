@@ -15,6 +15,7 @@ import time
 
 os.environ.setdefault('MUJOCO_GL', 'egl')
 
+from vgfm_mjx import compile_cache  # noqa: E402
 from vgfm_mjx.cli import fail, parse_bool  # noqa: E402
 from vgfm_mjx.presets import check_known_to_ogbench, group_preset, parse_env_id  # noqa: E402
 
@@ -58,6 +59,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument('--run-dir', help='output folder (default runs/<env>-<time>)')
     p.add_argument('--resume', action='store_true', help='continue the run in --run-dir from its latest checkpoint')
     p.add_argument('--no-progress', action='store_true', help='no progress bar')
+    compile_cache.add_argument(p)
     return p
 
 
@@ -135,6 +137,8 @@ def main(argv=None) -> int:
                 base = RunConfig.from_json(json.load(f))
         cfg = make_config(args, base)
         check_known_to_ogbench(cfg.task_id)
+        compile_cache.enable_unless_warp(args.compile_cache, cfg.eval_backend, cfg.env_id, cfg.eval_mjx_impl,
+                                         evaluates=cfg.eval_episodes > 0)
         run_dir = args.run_dir or os.path.join('runs', f'{cfg.env_id}-{time.strftime("%Y%m%d-%H%M%S")}')
         if args.generate_missing:
             from vgfm_mjx.data import generate_if_missing

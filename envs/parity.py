@@ -410,10 +410,7 @@ def main(argv=None) -> int:
                    help="cube and scene on impl='jax': pairs per collision-function group of the box broad phase "
                         "(envs.broadphase; default: the port's, envs.manipspace.JAX_BROADPHASE_PAIRS); 0 collides "
                         'every pair, as MJX does')
-    p.add_argument('--compile-cache', default=compile_cache.DEFAULT_DIR, metavar='DIR',
-                   help="--impl jax: JAX's persistent compilation cache, so that later runs with the same model and "
-                        "batch sizes skip XLA's compile (vgfm_mjx.compile_cache; default %(default)s; 'off' disables "
-                        'it). Never used with --impl warp')
+    compile_cache.add_argument(p)
     p.add_argument('--seed', type=int, default=0)
     p.add_argument('--json', help='write the result here too')
     args = p.parse_args(argv)

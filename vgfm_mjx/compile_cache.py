@@ -10,6 +10,7 @@ Not for MuJoCo Warp: MJX's Warp calls go through Warp's FFI, whose calls carry p
 from __future__ import annotations
 
 import os
+import sys
 
 import jax
 
@@ -25,7 +26,33 @@ def enable(cache_dir: str | None = DEFAULT_DIR, min_compile_secs: float = 1.0) -
     current = jax.config.jax_compilation_cache_dir
     if current:
         return current
-    os.makedirs(cache_dir, exist_ok=True)
+    try:
+        os.makedirs(cache_dir, exist_ok=True)
+    except OSError as e:  # a cache is only a speed-up: go on without it
+        print(f"warning: no compilation cache ({e}); pass --compile-cache DIR or 'off'", file=sys.stderr)
+        return None
     jax.config.update('jax_compilation_cache_dir', cache_dir)
     jax.config.update('jax_persistent_cache_min_compile_time_secs', float(min_compile_secs))
     return cache_dir
+
+
+def enable_unless_warp(cache_dir: str | None, eval_backend: str, env_id: str, mjx_impl: str,
+                       evaluates: bool = True) -> str | None:
+    """enable(cache_dir) for a train.py or eval.py process unless its evaluation runs MuJoCo Warp (the resolved
+    backend is 'mjx' with impl 'warp'). Call it before anything compiles: JAX decides once, at the first
+    compile, whether a process uses the cache."""
+    if evaluates:
+        from vgfm_mjx.evaluation import resolve_backend, resolve_mjx_impl
+
+        impl = resolve_mjx_impl(mjx_impl)
+        if resolve_backend(eval_backend, env_id, impl) == 'mjx' and impl == 'warp':
+            return None
+    return enable(cache_dir)
+
+
+def add_argument(parser) -> None:
+    """The --compile-cache option of train.py, eval.py and envs.parity."""
+    parser.add_argument('--compile-cache', default=DEFAULT_DIR, metavar='DIR',
+                        help="JAX's persistent compilation cache: a later run that builds the same programs (same "
+                             "model, shapes and options) loads them instead of compiling (vgfm_mjx.compile_cache; "
+                             "default %(default)s; 'off' disables it). Never used when MuJoCo Warp runs")
