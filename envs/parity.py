@@ -416,6 +416,8 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     if args.impl == 'jax':  # Warp's FFI calls carry per-process ids, so its programs must not be cached
         compile_cache.enable(args.compile_cache)
+    else:
+        compile_cache.disable_for_warp()
     with jax.enable_x64(args.precision == 'float64'):
         return _run(args)
 

@@ -72,5 +72,6 @@ def test_train_and_eval_leave_the_cache_off_where_warp_evaluates(monkeypatch, ba
     monkeypatch.setattr(evaluation.importlib.util, 'find_spec', lambda name: object())
     calls = []
     monkeypatch.setattr(compile_cache, 'enable', lambda d: calls.append(d) or d)
+    monkeypatch.setattr(jax.config, 'update', lambda name, value: calls.append((name, value)))
     used = compile_cache.enable_unless_warp('DIR', backend, env_id, impl, evaluates=evaluates)
-    assert (used == 'DIR') == cached and len(calls) == int(cached)
+    assert calls == (['DIR'] if cached else [('jax_enable_compilation_cache', False)]) and used == (calls[0] if cached else None)

@@ -46,8 +46,16 @@ def enable_unless_warp(cache_dir: str | None, eval_backend: str, env_id: str, mj
 
         impl = resolve_mjx_impl(mjx_impl)
         if resolve_backend(eval_backend, env_id, impl) == 'mjx' and impl == 'warp':
-            return None
+            return disable_for_warp()
     return enable(cache_dir)
+
+
+def disable_for_warp() -> None:
+    """Keep this process off the cache, even one the user set (JAX_COMPILATION_CACHE_DIR): it runs MuJoCo Warp."""
+    if jax.config.jax_compilation_cache_dir and jax.config.jax_enable_compilation_cache:
+        print('note: JAX compilation cache off for this process: MuJoCo Warp programs cannot be cached '
+              '(vgfm_mjx.compile_cache)', file=sys.stderr)
+    jax.config.update('jax_enable_compilation_cache', False)
 
 
 def add_argument(parser) -> None:
