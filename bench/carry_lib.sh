@@ -2,7 +2,7 @@
 # reassembled from the .warp1..N parts with its SHA256 checked.
 limit=$((64 * 1024 * 1024))
 tree=$(git ls-files -z | du -cb --files0-from=- | tail -1 | cut -f1)
-room=$((limit - tree - 2 * 1000 * 1000))  # what one call can carry besides the tree (2 MB spare for untracked files)
+room=$((limit - tree - 1000 * 1000))  # what one call can carry besides the tree (1 MB spare for untracked files)
 name=$(cat .warp1/NAME)
 sha=$(cat .warp[0-9]*/SHA256)
 tmp=$(mktemp -d)
