@@ -33,6 +33,7 @@ import warnings
 import numpy as np
 
 from envs.manipspace import XYZ_SCALE
+from vgfm_mjx import compile_cache
 
 LONG_CUBE_SINGLE = 100  # control steps: cube-single's episodes are ~64 steps when the first grasp holds, 150+ when it misses
 # what the port's reset leaves zero and OGBench's reset leaves as its goal pass (two random steps) set them
@@ -203,6 +204,7 @@ def long_steps_of(p: argparse.ArgumentParser, args) -> int:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     episode_arguments(p, 48)
+    compile_cache.add_argument(p)
     p.add_argument('--against', default='mjx', choices=['mjx', 'ogbench'],
                    help="the second side: the MJX port, or OGBench's env again from a perturbed start (--perturb)")
     p.add_argument('--perturb', type=float, metavar='EPS',
@@ -230,6 +232,8 @@ def main(argv=None) -> int:
 
     from envs import model_edits
     from vgfm_mjx.evaluation import episode_seeds
+
+    compile_cache.enable_for_impl(args.compile_cache, args.impl)
 
     with jax.enable_x64(args.impl == 'jax'):
         port, task = cube_port(args.env_id, args.impl, args.batch)

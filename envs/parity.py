@@ -414,10 +414,7 @@ def main(argv=None) -> int:
     p.add_argument('--seed', type=int, default=0)
     p.add_argument('--json', help='write the result here too')
     args = p.parse_args(argv)
-    if args.impl == 'jax':  # Warp's FFI calls carry per-process ids, so its programs must not be cached
-        compile_cache.enable(args.compile_cache)
-    else:
-        compile_cache.disable_for_warp()
+    compile_cache.enable_for_impl(args.compile_cache, args.impl)
     with jax.enable_x64(args.precision == 'float64'):
         return _run(args)
 

@@ -75,3 +75,14 @@ def test_train_and_eval_leave_the_cache_off_where_warp_evaluates(monkeypatch, ba
     monkeypatch.setattr(jax.config, 'update', lambda name, value: calls.append((name, value)))
     used = compile_cache.enable_unless_warp('DIR', backend, env_id, impl, evaluates=evaluates)
     assert calls == (['DIR'] if cached else [('jax_enable_compilation_cache', False)]) and used == (calls[0] if cached else None)
+
+
+@pytest.mark.parametrize('impl, cached', [('jax', True), ('warp', False)])
+def test_tools_of_one_impl_cache_only_mjx_jax(monkeypatch, impl, cached):
+    import jax
+
+    calls = []
+    monkeypatch.setattr(compile_cache, 'enable', lambda d: calls.append(d) or d)
+    monkeypatch.setattr(jax.config, 'update', lambda name, value: calls.append((name, value)))
+    compile_cache.enable_for_impl('DIR', impl)
+    assert calls == (['DIR'] if cached else [('jax_enable_compilation_cache', False)])

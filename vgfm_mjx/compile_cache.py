@@ -50,6 +50,13 @@ def enable_unless_warp(cache_dir: str | None, eval_backend: str, env_id: str, mj
     return enable(cache_dir)
 
 
+def enable_for_impl(cache_dir: str | None, impl: str) -> str | None:
+    """enable(cache_dir) for a tool that runs one MJX impl: MJX-JAX ('jax') only; 'warp' keeps the cache off."""
+    if impl == 'jax':
+        return enable(cache_dir)
+    return disable_for_warp()
+
+
 def disable_for_warp() -> None:
     """Keep this process off the cache, even one the user set (JAX_COMPILATION_CACHE_DIR): it runs MuJoCo Warp."""
     if jax.config.jax_compilation_cache_dir and jax.config.jax_enable_compilation_cache:
