@@ -62,14 +62,15 @@ def _enable_compile_cache(args) -> None:
     import json
 
     from vgfm_mjx.runner import CONFIG_FILE
+    from vgfm_mjx.training import RunConfig
 
     path = os.path.join(args.run_dir, CONFIG_FILE)
     if not os.path.exists(path):
         return  # sweep() says what is missing
     with open(path) as f:
-        cfg = json.load(f)
-    compile_cache.enable_unless_warp(args.compile_cache, args.eval_backend or cfg['eval_backend'], cfg['env_id'],
-                                     args.eval_mjx_impl or cfg['eval_mjx_impl'])
+        cfg = RunConfig.from_json(json.load(f))  # as sweep() reads it: fields an older run lacks take their defaults
+    compile_cache.enable_unless_warp(args.compile_cache, args.eval_backend or cfg.eval_backend, cfg.env_id,
+                                     args.eval_mjx_impl or cfg.eval_mjx_impl)
 
 
 if __name__ == '__main__':

@@ -1,4 +1,4 @@
-"""JAX's persistent compilation cache for the tools that compile large MJX-JAX programs.
+"""JAX's persistent compilation cache for train.py, eval.py and the tools that compile large MJX-JAX programs.
 
 On the 2-core CPU a scene closed loop of `envs.parity` compiles its rollout for 2-4 minutes per batch size of
 worlds, several times per run (docs/parity.md finding 66). With the cache on, a later process that builds the
@@ -45,8 +45,8 @@ def enable_unless_warp(cache_dir: str | None, eval_backend: str, env_id: str, mj
         from vgfm_mjx.evaluation import resolve_backend, resolve_mjx_impl
 
         impl = resolve_mjx_impl(mjx_impl)
-        if resolve_backend(eval_backend, env_id, impl) == 'mjx' and impl == 'warp':
-            return disable_for_warp()
+        if resolve_backend(eval_backend, env_id, impl) == 'mjx':
+            return enable_for_impl(cache_dir, impl)
     return enable(cache_dir)
 
 
@@ -66,7 +66,7 @@ def disable_for_warp() -> None:
 
 
 def add_argument(parser) -> None:
-    """The --compile-cache option of train.py, eval.py and envs.parity."""
+    """The --compile-cache option of train.py, eval.py, envs.parity and bench/paired_closed_loop.py."""
     parser.add_argument('--compile-cache', default=DEFAULT_DIR, metavar='DIR',
                         help="JAX's persistent compilation cache: a later run that builds the same programs (same "
                              "model, shapes and options) loads them instead of compiling (vgfm_mjx.compile_cache; "
