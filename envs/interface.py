@@ -146,8 +146,11 @@ class MjxEnv:
 
     def blank_data(self):
         """mjx.make_data for this env's impl (shapes only). Warp makes data from the MjModel, with its contact
-        buffer sized for `warp_batch` worlds."""
+        buffer sized for `warp_batch` worlds, and its kernels are compiled first, in parallel (prebuild_kernels)."""
         if self.impl == 'warp':
-            return mjx.make_data(self.mj_model, impl='warp', naconmax=self.warp_contacts_per_world * self.warp_batch,
-                                 njmax=self.warp_constraints_per_world)
+            from envs.physics_warp import prebuild_kernels
+
+            naconmax, njmax = self.warp_contacts_per_world * self.warp_batch, self.warp_constraints_per_world
+            prebuild_kernels(self.mj_model, self.model, naconmax, njmax)  # in parallel, before the first step
+            return mjx.make_data(self.mj_model, impl='warp', naconmax=naconmax, njmax=njmax)
         return mjx.make_data(self.model)

@@ -9,8 +9,11 @@ its kernels lazily, so it must be imported before the first Warp step (the ports
 Needs warp-lang (`pip install -e '.[warp]'`).
 """
 
+import dataclasses
+import os
 from typing import Tuple
 
+import numpy as np
 import warp as wp
 from mujoco.mjx.third_party.mujoco_warp._src import collision_primitive as _primitive
 from mujoco.mjx.third_party.mujoco_warp._src.collision_primitive_core import (
@@ -50,3 +53,75 @@ if not hasattr(_primitive, 'plane_capsule'):  # a private name: fail loudly if a
     raise ImportError('mujoco_warp collision_primitive has no plane_capsule to patch; the patch was written for '
                       'mujoco-mjx 3.17.0; install that version or port the patch (docs/parity.md, finding 28)')
 _primitive.plane_capsule = plane_capsule_c_frame
+
+
+# ---------------------------------------------------------------------------------------------- kernel prebuild
+# Warp compiles a kernel module on its first launch, so MJX's first Warp step compiles dozens of modules one after
+# another: scene's convex-collision kernels (one module per pair of geom types) take about a minute each with
+# NVRTC, and an H100 machine spent more than 8 minutes there (docs/benchmarks.md, session 48). A dry step of
+# MuJoCo Warp itself (launches recorded, none run) lists the modules that a step launches; wp.force_load then
+# compiles them on a thread pool, or loads them from Warp's kernel cache when they are there.
+_PREBUILT: dict = {}
+
+
+def _launch_size(dim) -> int:
+    return int(np.prod(dim)) if isinstance(dim, (tuple, list)) else int(dim)
+
+
+def kernel_modules(mj_model, model=None, naconmax: int | None = None, njmax: int | None = None) -> dict:
+    """{(kernel module, block_dim): kernel name} for every kernel that MuJoCo Warp's forward and step of
+    `mj_model` launch, from a dry run on one world. `model` (the mjx.Model, impl='warp') gives the private
+    options the port set on it (e.g. run_rne_postconstraint), which choose kernels."""
+    from mujoco.mjx.third_party import mujoco_warp as mjwp
+
+    launched = {}
+
+    def record(kernel, dim=1, *args, block_dim=None, **kwargs):
+        if _launch_size(dim) > 0:  # Warp returns before loading a module for an empty launch
+            launched.setdefault((kernel.module, block_dim), kernel.key)
+
+    def loop_once(condition, while_body, **kwargs):  # the solver's wp.capture_while: one pass reaches every kernel
+        while_body(**kwargs)
+
+    def both_branches(condition, on_true=None, on_false=None, **kwargs):
+        for branch in (on_true, on_false):
+            if branch is not None:
+                branch(**kwargs)
+
+    names = ('launch', 'launch_tiled', 'capture_while', 'capture_if')
+    real = {name: getattr(wp, name) for name in names}
+    for name, fake in zip(names, (record, record, loop_once, both_branches)):
+        setattr(wp, name, fake)
+    try:
+        mw = mjwp.put_model(mj_model)
+        if model is not None:  # MJX's private Warp options (ints and bools choose kernels; arrays do not)
+            for field in dataclasses.fields(model.opt._impl):
+                value = getattr(model.opt._impl, field.name)
+                if hasattr(mw.opt, field.name) and isinstance(value, (bool, int, np.integer, np.bool_)):
+                    setattr(mw.opt, field.name, type(getattr(mw.opt, field.name))(value))
+        dw = mjwp.make_data(mj_model, nworld=1, naconmax=naconmax, njmax=njmax)
+        mjwp.forward(mw, dw)
+        mjwp.step(mw, dw)
+    finally:
+        for name, fn in real.items():
+            setattr(wp, name, fn)
+    return launched
+
+
+def prebuild_kernels(mj_model, model=None, naconmax: int | None = None, njmax: int | None = None,
+                     max_workers: int | None = None) -> int:
+    """Compile (or load from Warp's kernel cache) every kernel module of MuJoCo Warp's step of `mj_model` in
+    parallel, `max_workers` threads (default: every core), before MJX's first step would compile them one by one.
+    Once per model and buffer sizes in a process; returns the number of modules."""
+    key = (id(mj_model), naconmax, njmax)
+    if key not in _PREBUILT:
+        found = kernel_modules(mj_model, model, naconmax, njmax)
+        by_block_dim: dict = {}
+        for module, block_dim in found:
+            by_block_dim.setdefault(block_dim, []).append(module)
+        workers = os.cpu_count() if max_workers is None else max_workers
+        for block_dim, modules in by_block_dim.items():
+            wp.force_load(device=wp.get_device(), modules=list(dict.fromkeys(modules)), block_dim=block_dim,
+                          max_workers=workers)
+        _PREBUILT[key] = (mj_model, len(found))  # the model is kept so that its id is not reused
+    return _PREBUILT[key][1]

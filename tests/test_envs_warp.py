@@ -155,3 +155,41 @@ def test_warp_capsule_box_contacts_within_margin_are_c_mujocos(gap):
     np.testing.assert_allclose(np.asarray(dx._impl.contact__dist)[:n][order], d.contact.dist[c_order], atol=1e-6)
     np.testing.assert_allclose(np.asarray(dx._impl.contact__pos)[:n][order], d.contact.pos[c_order], atol=1e-6)
     np.testing.assert_allclose(np.asarray(dx.qacc), d.qacc, rtol=1e-4, atol=1e-3)
+
+
+def test_warp_prebuild_lists_every_kernel_module_a_step_launches():
+    """envs.physics_warp's dry step finds every kernel module that the port's jitted reset and step launch on
+    MuJoCo Warp (launches of no threads load nothing), so prebuild_kernels leaves none to compile one by one."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+    import warp as wp
+
+    from envs import physics_warp, registry
+
+    env = registry.make('cube-single-play-singletask-task2-v0', impl='warp')
+    env.size_for_batch(2)
+    launched = set()
+    real = {name: getattr(wp, name) for name in ('launch', 'launch_tiled')}
+
+    def recorder(name):
+        def launch(kernel, *args, **kwargs):
+            if int(np.prod(kwargs.get('dim', args[0] if args else 1))) > 0:
+                launched.add(kernel.module.name)
+            return real[name](kernel, *args, **kwargs)
+        return launch
+
+    for name in real:
+        setattr(wp, name, recorder(name))
+    try:
+        state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), 2))
+        jax.block_until_ready(jax.jit(jax.vmap(env.step))(state, jnp.zeros((2, 5))).obs)
+    finally:
+        for name, fn in real.items():
+            setattr(wp, name, fn)
+    naconmax, njmax = env.warp_contacts_per_world * 2, env.warp_constraints_per_world
+    found = {module.name for module, _ in physics_warp.kernel_modules(env.mj_model, env.model, naconmax, njmax)}
+    assert any(name.startswith('ccd_kernel_builder') for name in found)  # the convex-collision kernels
+    assert len(launched) > 20 and launched <= found, sorted(launched - found)
+    assert physics_warp.prebuild_kernels(env.mj_model, env.model, naconmax, njmax) == len(
+        physics_warp.kernel_modules(env.mj_model, env.model, naconmax, njmax))
