@@ -43,7 +43,10 @@ def bench_backend(name, env_ids, episodes, agent, params, flow_steps, seeds, wor
     if name == 'mjx':
         from vgfm_mjx.evaluation.mjx import MJXBackend
 
-        backend, build_s = timed(lambda: MJXBackend(env_ids, episodes, impl=impl, precision=precision))
+        # a benchmark keeps what overflowed (rare: e.g. MuJoCo Warp's fixed EPA horizon, once in 1,600 scene
+        # episodes on an H100) and counts it in the row, where an evaluation raises
+        backend, build_s = timed(lambda: MJXBackend(env_ids, episodes, impl=impl, precision=precision,
+                                                    on_overflow='record'))
     else:
         backend, build_s = timed(lambda: make_backend(name, env_ids, episodes, workers))
     try:
@@ -58,14 +61,21 @@ def bench_backend(name, env_ids, episodes, agent, params, flow_steps, seeds, wor
             first_s = sum(per_t)
         else:
             res, first_s = timed(lambda: evaluate(backend, agent, params, flow_steps, key, seeds))
+            print(f'mjx run 1: {first_s:.1f} s with {backend.last_compile_s:.1f} s of compile', flush=True)
         compile_s = getattr(backend, 'last_compile_s', 0.0)  # mjx compiles ahead of time inside the call
+        overflows = [getattr(backend, 'last_overflow_episodes', 0)]
         row = {'backend': name, 'build_s': build_s, 'compile_s': compile_s, 'run_s': first_s - compile_s}
         if name != 'mjx':
             row['per_t_s'] = per_t
         if repeats > 1:  # the same sweep again (MuJoCo Warp builds its kernels at their first launch, in run 1)
-            runs = [first_s - compile_s] + [timed(lambda: evaluate(backend, agent, params, flow_steps, key, seeds))[1]
-                                            for _ in range(repeats - 1)]
+            runs = [first_s - compile_s]
+            for i in range(repeats - 1):
+                runs.append(timed(lambda: evaluate(backend, agent, params, flow_steps, key, seeds))[1])
+                overflows.append(backend.last_overflow_episodes)
+                print(f'mjx run {i + 2}: {runs[-1]:.1f} s', flush=True)
             row.update(run_s=runs[-1], first_run_s=runs[0], runs_s=runs)
+        if name == 'mjx':  # episodes per run whose physics overflowed a buffer (kept; see MJXBackend.on_overflow)
+            row['overflow_episodes'] = overflows
         row['env_steps'] = int(sum(r['length'].sum() for r in res.values()))
         row['mean_success'] = float(np.mean([r['success'].mean() for r in res.values()]))
         return row

@@ -134,6 +134,17 @@ class MjxEnv:
                 'more pairs per group (registry.make(..., jax_broadphase_pairs=K); envs.parity: '
                 '--jax-broadphase-pairs K, 0 for none), or evaluate on OGBench\'s own envs (train.py / eval.py: '
                 '--eval-backend cpu).')
+        from mujoco.mjx.third_party.mujoco_warp import OverflowType
+
+        merged = int(np.bitwise_or.reduce(np.asarray(bits, np.int64).ravel(), initial=0))
+        if bad and merged == int(OverflowType.EPA_HORIZON):
+            raise PhysicsOverflowError(
+                f'MuJoCo Warp\'s EPA (penetration depth of convex collisions) ran out of horizon edges in {bad} of '
+                f'{np.size(bits)} episodes of {self.env_id} and dropped those contacts for that step, so these results '
+                'are not OGBench\'s physics. Its horizon is a fixed size in MuJoCo Warp (MJ_MAX_EPAHORIZON), no buffer '
+                'these options set: evaluate again with other seeds, or on OGBench\'s own envs (train.py / eval.py: '
+                '--eval-backend cpu), or keep the episodes and record the overflow '
+                '(MJXBackend(on_overflow=\'record\')).')
         if bad:
             raise PhysicsOverflowError(
                 f'MuJoCo Warp overflowed its buffers ({overflow_names(bits)}) in {bad} of {np.size(bits)} episodes of '

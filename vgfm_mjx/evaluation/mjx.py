@@ -18,6 +18,7 @@ import contextlib
 import importlib.util
 import sys
 import time
+import warnings
 
 import jax
 import jax.numpy as jnp
@@ -31,14 +32,16 @@ class MJXBackend:
     def __init__(self, env_ids: list[str], episodes: int, impl: str = 'jax', max_steps: int | None = None,
                  precision: str | None = None, chunk_steps: int = 25, progress: bool = True, world_batch: int = 0,
                  min_world_batch: int = 0, warp_contacts_per_world: int | None = None,
-                 warp_constraints_per_world: int | None = None, env_kwargs: dict | None = None):
+                 warp_constraints_per_world: int | None = None, env_kwargs: dict | None = None,
+                 on_overflow: str = 'raise'):
         """env_ids: one OGBench singletask id per member (one dataset); `max_steps` shortens the time limit
         (tests only; results then differ from OGBench's protocol). `precision` defaults to the impl's: float64
         for 'jax', float32 for 'warp' (the only one MuJoCo Warp has). `chunk_steps` control steps run per device
         call (see `_programs`). `world_batch` > 0 steps `run`'s worlds in groups of that size, and
         `min_world_batch` lets `run` halve a last group down to that size as its episodes end (see `run`).
         `warp_contacts_per_world` and `warp_constraints_per_world` override the env's MuJoCo Warp buffer sizes
-        (envs.interface.MjxEnv); a rollout that overflows them raises envs.interface.PhysicsOverflowError.
+        (envs.interface.MjxEnv); a rollout that overflows them raises envs.interface.PhysicsOverflowError, or
+        with `on_overflow='record'` (benchmarks) warns and counts the episodes in `last_overflow_episodes`.
         `env_kwargs` go to the port's constructor (registry.make), e.g. jax_broadphase_pairs."""
         from envs import registry
 
@@ -72,6 +75,23 @@ class MJXBackend:
         self._compiled = {}
         self.last_compile_s = 0.0  # compile time of the last run_many (0 when it reused a program)
         self.last_contacts_per_world_peak = 0.0  # of the last `run` (MuJoCo Warp's buffer use; 0 for MJX-JAX)
+        if on_overflow not in ('raise', 'record'):
+            raise ValueError(f"on_overflow must be 'raise' or 'record', got {on_overflow!r}")
+        self.on_overflow = on_overflow
+        self.last_overflow_episodes, self.last_overflow_names = 0, ''  # of the last run (on_overflow='record')
+
+    def _check_buffers(self, bits, worlds: int, final: bool = True) -> None:
+        """Raise on overflowed physics buffers (env.check_buffers), or record them (on_overflow='record')."""
+        if self.on_overflow == 'raise':
+            self.env.check_buffers(bits, worlds)
+        elif final:
+            from envs.interface import overflow_names
+
+            self.last_overflow_episodes = int(np.count_nonzero(bits))
+            self.last_overflow_names = overflow_names(bits)
+            if self.last_overflow_episodes:
+                warnings.warn(f'{self.env.env_id}: {self.last_overflow_episodes} of {np.size(bits)} episodes '
+                              f'overflowed ({self.last_overflow_names}); kept, as on_overflow=\'record\' asks')
 
     def _precision(self):
         """x64 for the env's model, tracing and execution (the model must be uploaded in the same mode)."""
@@ -192,7 +212,7 @@ class MJXBackend:
                        disable=not self.progress, file=sys.stderr, leave=False, mininterval=2.0) as bar:
                 for t in range(self.max_episode_steps):
                     running = read_back()
-                    self.env.check_buffers(overflow, largest)  # at once: a long rollout with dropped contacts is lost anyway
+                    self._check_buffers(overflow, largest, final=False)  # at once: a long rollout with dropped contacts is lost anyway
                     alive = int(sum(r.sum() for r in running))
                     bar.set_postfix_str(f'{alive}/{n} episodes running, {len(carries)} x {size} worlds', refresh=False)
                     bar.update(t - bar.n)
@@ -216,7 +236,7 @@ class MJXBackend:
                             acts = actions[np.where(s >= 0, s, 0)].reshape(1, size, 1, -1)
                             carries[c] = advance(carry, jnp.asarray(acts), jnp.int32(t))
             read_back()
-            self.env.check_buffers(overflow, largest)
+            self._check_buffers(overflow, largest)
             self.last_contacts_per_world_peak = peak
             return {'success': success.reshape(M, E), 'length': length.reshape(M, E)}
 
@@ -259,7 +279,7 @@ class MJXBackend:
                     if remaining == 0:
                         break
             success, length = np.asarray(carry[2]).astype(np.float32), np.asarray(carry[3])
-            self.env.check_buffers(self.env.buffer_overflows(carry[0]), total)
+            self._check_buffers(self.env.buffer_overflows(carry[0]), total)
         return [{'success': success[i], 'length': length[i]} for i in range(len(policies))]
 
     def close(self) -> None:
