@@ -112,7 +112,10 @@ def prebuild_kernels(mj_model, model=None, naconmax: int | None = None, njmax: i
                      max_workers: int | None = None) -> int:
     """Compile (or load from Warp's kernel cache) every kernel module of MuJoCo Warp's step of `mj_model` in
     parallel, `max_workers` threads (default: every core), before MJX's first step would compile them one by one.
-    Once per model and buffer sizes in a process; returns the number of modules."""
+    Once per model and buffer sizes in a process; returns the number of modules (0 with VGFM_WARP_PREBUILD=0 in
+    the environment, which leaves the modules to Warp's first launches, one by one, as without this function)."""
+    if os.environ.get('VGFM_WARP_PREBUILD', '1') == '0':
+        return 0
     key = (id(mj_model), naconmax, njmax)
     if key not in _PREBUILT:
         found = kernel_modules(mj_model, model, naconmax, njmax)

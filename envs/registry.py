@@ -58,11 +58,13 @@ class UnknownEnvError(ValueError):
 # (66.7 s; 205 s counting the first run's kernel builds and the compile, session 34) beats the cpu backend's on the
 # same kind of machine (about 470 s, session 37) by 7x (2.3x).
 # Not cube-single on MJX-JAX: its sweep is 2.3x slower than the cpu backend on a 16-core H100 machine (session 8).
-# cube-double on MuJoCo Warp has its 200-episode parity too, but its sweep has never been timed. On MJX-JAX
+# cube-double on MuJoCo Warp: all five tasks agree over 200 episodes or more, and on an H100 its sweep (28.0 s; 61 s
+# counting the compile) is 4.7x the cpu backend's (131.2 s) on the same machine (session 49). On MJX-JAX
 # cube-double has its 200-episode parity with today's model (findings 57-64) and scene too few closed loops yet; no
 # MJX-JAX sweep has been timed on the GPU since the box broad phase (finding 65). Locomotion has no goal-reaching policy to measure
 # success parity with (there MJX-JAX is 1.7x faster than the cpu backend and MuJoCo Warp 9-11x).
-DEFAULT_READY: dict[str, tuple[str, ...]] = {'cube-single-play': ('warp',), 'scene-play': ('warp',)}
+DEFAULT_READY: dict[str, tuple[str, ...]] = {'cube-single-play': ('warp',), 'cube-double-play': ('warp',),
+                                              'scene-play': ('warp',)}
 
 
 def known_env_ids() -> list[str]:
