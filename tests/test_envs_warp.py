@@ -73,7 +73,7 @@ def test_warp_buffer_overflow_stops_the_rollout_and_buffer_size_changes_nothing_
         tight.run_many([lambda params, obs, keys: jnp.zeros(obs.shape[:2] + (5,))], None, seeds, jax.random.PRNGKey(0))
     recorded = MJXBackend([env_id], episodes=2, impl='warp', max_steps=2, progress=False, warp_contacts_per_world=2,
                           on_overflow='record')  # benchmarks: keep the episodes, count them
-    with pytest.warns(UserWarning, match=r'2 of 2 episodes overflowed \(narrowphase'):
+    with pytest.warns(UserWarning, match=r'2 of 2 episodes overflowed \(.*narrowphase'):
         out = recorded.run_many([lambda params, obs, keys: jnp.zeros(obs.shape[:2] + (5,))], None, seeds,
                                 jax.random.PRNGKey(0))
     assert recorded.last_overflow_episodes == 2 and out[0]['length'].shape == (1, 2)
