@@ -26,6 +26,8 @@
 #   prof_ant, prof_ant_small, prof_humanoid, prof_cube  bench/warp_profile.py on Warp (1,600 worlds, 50 control steps):
 #                 time per step, Newton iterations, contacts and constraint rows used, and the kernel trace's summary
 #                 (trace_prof_*.txt); prof_ant_small with smaller contact/constraint buffers; PROF_ARGS adds flags
+#   builds_ant, builds_cube  bench/warp_kernel_builds.py: the first Warp reset and step from an empty kernel cache,
+#                 Warp's builds one by one against the ports' parallel prebuild (envs.physics_warp)
 #   warp_parity   envs.parity cube-single with impl='warp' (needs warp-lang: see the MuJoCo Warp lines below)
 #   kin_cube, kin_scene  bench/physics_ab.py --patch kinematics at 1600 worlds: MJX's fused forward kinematics
 #                 against ours with barriers between tree levels (docs/parity.md finding 24), and the trace
@@ -110,6 +112,13 @@ warp_prof() {  # name, env id, limit, extra args: bench/warp_profile.py with a k
   echo "== $1 (rc $?)"; grep -v '^{' $OUT/warp_profile_$1.log | tail -1 | cut -c1-500
   trace_tail $1
 }
+builds() {  # name, env id, limit: bench/warp_kernel_builds.py, the first Warp reset and step from an empty kernel
+  # cache without and with the parallel prebuild, each in a fresh process
+  local lim=$(cap $3); [ $lim -lt 30 ] && { echo "== $1 skipped ($lim s left of BUDGET_S)"; return; }
+  timeout $lim python3 bench/warp_kernel_builds.py $2 --worlds 1600 --json $OUT/warp_kernel_builds.jsonl 2>&1 \
+    | tr '\r' '\n' | quiet > $OUT/warp_kernel_builds_$1.log
+  echo "== $1 (rc $?)"; grep -E '^ *(serial|parallel):' $OUT/warp_kernel_builds_$1.log
+}
 # 200 x 230 MB fits the 128 GB host; seed 100: other episodes than the CPU runs' (seeds 0-4), so envs.parity_record pools both
 CL="--closed-loop 200 --oracle-noise ${CL_NOISE:-0.1 0.5} --workers 16 --cpu-envs 200 --seed ${CL_SEED:-100} ${CL_TASKS:+--tasks $CL_TASKS}"
 CL_ONLY="--resets 0 --states 0 $CL"  # argparse keeps the last value of a flag
@@ -137,6 +146,8 @@ for part in ${PARTS:-bench_cube cube_single bench_ant antmaze cube_double scene}
       "--contacts-per-world 16 --constraints-per-world 64" ;;
     prof_humanoid) warp_prof prof_humanoid humanoidmaze-medium-navigate-singletask-task1-v0 ${!lim:-200} ;;
     prof_cube) warp_prof prof_cube cube-single-play-singletask-task2-v0 ${!lim:-350} ;;
+    builds_ant) builds builds_ant antmaze-large-navigate-singletask-task1-v0 ${!lim:-240} ;;
+    builds_cube) builds builds_cube cube-single-play-singletask-task2-v0 ${!lim:-450} ;;
     warp_parity) parity cube_single_warp cube-single-play-singletask-task2-v0 ${!lim:-150} "$WARP" ;;
     bench_scene) bench scene scene-play-singletask-task2-v0 ${!lim:-400} ;;
     bench_cube_double) bench cube_double cube-double-play-singletask-task2-v0 ${!lim:-300} ;;
