@@ -43,8 +43,8 @@ def bench_backend(name, env_ids, episodes, agent, params, flow_steps, seeds, wor
     if name == 'mjx':
         from vgfm_mjx.evaluation.mjx import MJXBackend
 
-        # a benchmark keeps what overflowed (rare: e.g. MuJoCo Warp's fixed EPA horizon, once in 1,600 scene
-        # episodes on an H100) and counts it in the row, where an evaluation raises
+        # a benchmark keeps what overflowed and counts it in the row, where an evaluation raises on overflowed
+        # buffers (it counts only MuJoCo Warp's EPA horizon, a fixed size: once in 1,600 scene episodes, H100)
         backend, build_s = timed(lambda: MJXBackend(env_ids, episodes, impl=impl, precision=precision,
                                                     on_overflow='record'))
     else:

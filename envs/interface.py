@@ -142,9 +142,7 @@ class MjxEnv:
                 f'MuJoCo Warp\'s EPA (penetration depth of convex collisions) ran out of horizon edges in {bad} of '
                 f'{np.size(bits)} episodes of {self.env_id} and dropped those contacts for that step, so these results '
                 'are not OGBench\'s physics. Its horizon is a fixed size in MuJoCo Warp (MJ_MAX_EPAHORIZON), no buffer '
-                'these options set: evaluate again with other seeds, or on OGBench\'s own envs (train.py / eval.py: '
-                '--eval-backend cpu), or keep the episodes and record the overflow '
-                '(MJXBackend(on_overflow=\'record\')).')
+                'these options set (the mjx evaluation backend counts such episodes instead of stopping).')
         if bad:
             raise PhysicsOverflowError(
                 f'MuJoCo Warp overflowed its buffers ({overflow_names(bits)}) in {bad} of {np.size(bits)} episodes of '

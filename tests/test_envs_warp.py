@@ -77,6 +77,7 @@ def test_warp_buffer_overflow_stops_the_rollout_and_buffer_size_changes_nothing_
         out = recorded.run_many([lambda params, obs, keys: jnp.zeros(obs.shape[:2] + (5,))], None, seeds,
                                 jax.random.PRNGKey(0))
     assert recorded.last_overflow_episodes == 2 and out[0]['length'].shape == (1, 2)
+    assert out[0]['physics_overflow'].tolist() == [[True, True]]
 
     obs = {}
     for per_world in (16, 64):
@@ -199,3 +200,24 @@ def test_warp_prebuild_lists_every_kernel_module_a_step_launches():
     assert len(launched) > 20 and launched <= found, sorted(launched - found)
     assert physics_warp.prebuild_kernels(env.mj_model, env.model, naconmax, njmax) == len(
         physics_warp.kernel_modules(env.mj_model, env.model, naconmax, njmax))
+
+
+def test_warp_epa_horizon_overflow_is_counted_not_raised():
+    """No buffer size fixes MuJoCo Warp's EPA horizon (a fixed size), so an evaluation counts the episodes that
+    ran out of it and goes on; a buffer overflow beside it still raises."""
+    import numpy as np
+    from mujoco.mjx.third_party.mujoco_warp import OverflowType
+
+    from envs.interface import MjxEnv, PhysicsOverflowError
+    from vgfm_mjx.evaluation.mjx import MJXBackend
+
+    env = MjxEnv()
+    env.impl, env.env_id = 'warp', 'scene-play-singletask-task2-v0'
+    backend = MJXBackend.__new__(MJXBackend)  # only the check, without building a port
+    backend.env, backend.on_overflow = env, 'raise'
+    bits = np.array([0, int(OverflowType.EPA_HORIZON), 0])
+    with pytest.warns(UserWarning, match=r'1 of 3 episodes overflowed \(epa_horizon\)'):
+        backend._check_buffers(bits, 3)
+    assert backend.last_overflow_episodes == 1
+    with pytest.raises(PhysicsOverflowError, match='narrowphase'):
+        backend._check_buffers(bits | int(OverflowType.NARROWPHASE), 3)

@@ -123,7 +123,10 @@ def train(cfg: RunConfig, run_dir: str, resume: bool = False, data=None, progres
                     logs.append_rows(eval_log, [
                         _row(step, m, {'flow_steps': cfg.agent.flow_steps, 'success': float(res['success'][i].mean()),
                                        'episodes': cfg.eval_episodes, 'mean_length': float(res['length'][i].mean()),
-                                       'backend': backend.name})
+                                       'backend': backend.name,
+                                       # episodes whose physics overflowed (MuJoCo Warp's EPA horizon; kept)
+                                       'physics_overflow_episodes': int(res['physics_overflow'][i].sum())
+                                       if 'physics_overflow' in res else 0})
                         for i, m in enumerate(members)
                     ])
                     bar.set_description('')

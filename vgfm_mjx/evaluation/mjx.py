@@ -26,6 +26,15 @@ import numpy as np
 from tqdm.auto import tqdm
 
 
+def _unfixable_overflow_bits(impl: str) -> int:
+    """MuJoCo Warp's overflow bits that no buffer option fixes (its EPA horizon has a fixed size)."""
+    if impl != 'warp':
+        return 0
+    from mujoco.mjx.third_party.mujoco_warp import OverflowType
+
+    return int(OverflowType.EPA_HORIZON)
+
+
 class MJXBackend:
     name = 'mjx'
 
@@ -41,7 +50,8 @@ class MJXBackend:
         `min_world_batch` lets `run` halve a last group down to that size as its episodes end (see `run`).
         `warp_contacts_per_world` and `warp_constraints_per_world` override the env's MuJoCo Warp buffer sizes
         (envs.interface.MjxEnv); a rollout that overflows them raises envs.interface.PhysicsOverflowError, or
-        with `on_overflow='record'` (benchmarks) warns and counts the episodes in `last_overflow_episodes`.
+        with `on_overflow='record'` (benchmarks) warns and counts the episodes (`last_overflow_episodes`; per
+        episode `physics_overflow` in the results). See `_check_buffers` for the one overflow never raised.
         `env_kwargs` go to the port's constructor (registry.make), e.g. jax_broadphase_pairs."""
         from envs import registry
 
@@ -78,20 +88,26 @@ class MJXBackend:
         if on_overflow not in ('raise', 'record'):
             raise ValueError(f"on_overflow must be 'raise' or 'record', got {on_overflow!r}")
         self.on_overflow = on_overflow
-        self.last_overflow_episodes, self.last_overflow_names = 0, ''  # of the last run (on_overflow='record')
+        self.last_overflow_episodes, self.last_overflow_names = 0, ''  # of the last run
 
     def _check_buffers(self, bits, worlds: int, final: bool = True) -> None:
-        """Raise on overflowed physics buffers (env.check_buffers), or record them (on_overflow='record')."""
+        """Raise on overflowed physics buffers (env.check_buffers), or record them (on_overflow='record').
+        MuJoCo Warp's EPA-horizon overflow is always recorded, never raised: no buffer size fixes it (a fixed
+        24 edges), it drops one pair's contact for a substep, and it is rare (1 of 1,600 random-policy scene
+        episodes on an H100), so a long training run should not stop on it; its episodes are counted instead
+        (`last_overflow_episodes`, and `physics_overflow` per episode in the results)."""
+        bits = np.asarray(bits, np.int64)
         if self.on_overflow == 'raise':
-            self.env.check_buffers(bits, worlds)
-        elif final:
+            self.env.check_buffers(bits & ~_unfixable_overflow_bits(self.env.impl), worlds)
+        if final:
             from envs.interface import overflow_names
 
             self.last_overflow_episodes = int(np.count_nonzero(bits))
             self.last_overflow_names = overflow_names(bits)
             if self.last_overflow_episodes:
                 warnings.warn(f'{self.env.env_id}: {self.last_overflow_episodes} of {np.size(bits)} episodes '
-                              f'overflowed ({self.last_overflow_names}); kept, as on_overflow=\'record\' asks')
+                              f'overflowed ({self.last_overflow_names}); their results are kept and counted '
+                              '(physics_overflow)', stacklevel=3)
 
     def _precision(self):
         """x64 for the env's model, tracing and execution (the model must be uploaded in the same mode)."""
@@ -238,7 +254,8 @@ class MJXBackend:
             read_back()
             self._check_buffers(overflow, largest)
             self.last_contacts_per_world_peak = peak
-            return {'success': success.reshape(M, E), 'length': length.reshape(M, E)}
+            return {'success': success.reshape(M, E), 'length': length.reshape(M, E),
+                    'physics_overflow': overflow.reshape(M, E) != 0}
 
     def run_many(self, policies, actor_params, episode_seeds: np.ndarray, key) -> list[dict]:
         """Roll out every episode once per policy; the same initial states for every policy.
@@ -279,8 +296,11 @@ class MJXBackend:
                     if remaining == 0:
                         break
             success, length = np.asarray(carry[2]).astype(np.float32), np.asarray(carry[3])
-            self._check_buffers(self.env.buffer_overflows(carry[0]), total)
-        return [{'success': success[i], 'length': length[i]} for i in range(len(policies))]
+            overflow = self.env.buffer_overflows(carry[0])
+            self._check_buffers(overflow, total)
+        overflow = np.asarray(overflow).reshape(success.shape) != 0
+        return [{'success': success[i], 'length': length[i], 'physics_overflow': overflow[i]}
+                for i in range(len(policies))]
 
     def close(self) -> None:
         self._compiled.clear()
