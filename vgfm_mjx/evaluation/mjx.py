@@ -37,6 +37,8 @@ def _unfixable_overflow_bits(impl: str) -> int:
 
 class MJXBackend:
     name = 'mjx'
+    on_overflow = 'raise'
+    last_overflow_episodes, last_overflow_names = 0, ''  # of the last run
 
     def __init__(self, env_ids: list[str], episodes: int, impl: str = 'jax', max_steps: int | None = None,
                  precision: str | None = None, chunk_steps: int = 25, progress: bool = True, world_batch: int = 0,
@@ -88,7 +90,6 @@ class MJXBackend:
         if on_overflow not in ('raise', 'record'):
             raise ValueError(f"on_overflow must be 'raise' or 'record', got {on_overflow!r}")
         self.on_overflow = on_overflow
-        self.last_overflow_episodes, self.last_overflow_names = 0, ''  # of the last run
 
     def _check_buffers(self, bits, worlds: int, final: bool = True) -> None:
         """Raise on overflowed physics buffers (env.check_buffers), or record them (on_overflow='record').
@@ -98,7 +99,7 @@ class MJXBackend:
         (`last_overflow_episodes`, and `physics_overflow` per episode in the results)."""
         bits = np.asarray(bits, np.int64)
         if self.on_overflow == 'raise':
-            self.env.check_buffers(bits & ~_unfixable_overflow_bits(self.env.impl), worlds)
+            self.env.check_buffers(bits & ~_unfixable_overflow_bits(getattr(self.env, 'impl', 'jax')), worlds)
         if final:
             from envs.interface import overflow_names
 
