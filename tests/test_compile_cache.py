@@ -59,7 +59,8 @@ def test_a_directory_that_cannot_be_made_warns_and_runs_without(tmp_path):
     ('auto', 'scene-play-singletask-task2-v0', 'auto', True, False),  # default-ready on Warp: Warp runs
     ('mjx', 'cube-double-play-singletask-task1-v0', 'warp', True, False),
     ('mjx', 'scene-play-singletask-task2-v0', 'warp', False, True),  # no evaluation, so no Warp
-    ('auto', 'cube-double-play-singletask-task1-v0', 'auto', True, True),  # not default-ready: the cpu backend
+    ('auto', 'cube-double-play-singletask-task1-v0', 'auto', True, False),  # default-ready on Warp since session 49
+    ('auto', 'antmaze-large-navigate-singletask-task1-v0', 'auto', True, True),  # not default-ready: the cpu backend
     ('cpu', 'scene-play-singletask-task2-v0', 'warp', True, True),
     ('mjx', 'scene-play-singletask-task2-v0', 'jax', True, True),
 ])
