@@ -31,6 +31,13 @@ def _overflow_flags() -> tuple:
 
 
 @functools.cache
+def _epa_horizon_bit() -> int:  # imported only where Warp overflowed: MuJoCo Warp needs warp-lang
+    from mujoco.mjx.third_party.mujoco_warp import OverflowType
+
+    return int(OverflowType.EPA_HORIZON)
+
+
+@functools.cache
 def _overflow_mask() -> int:
     return sum(int(f) for f in _overflow_flags())
 
@@ -134,10 +141,8 @@ class MjxEnv:
                 'more pairs per group (registry.make(..., jax_broadphase_pairs=K); envs.parity: '
                 '--jax-broadphase-pairs K, 0 for none), or evaluate on OGBench\'s own envs (train.py / eval.py: '
                 '--eval-backend cpu).')
-        from mujoco.mjx.third_party.mujoco_warp import OverflowType
-
         merged = int(np.bitwise_or.reduce(np.asarray(bits, np.int64).ravel(), initial=0))
-        if bad and merged == int(OverflowType.EPA_HORIZON):
+        if bad and merged == _epa_horizon_bit():
             raise PhysicsOverflowError(
                 f'MuJoCo Warp\'s EPA (penetration depth of convex collisions) ran out of horizon edges in {bad} of '
                 f'{np.size(bits)} episodes of {self.env_id} and dropped those contacts for that step, so these results '
