@@ -26,15 +26,6 @@ import numpy as np
 from tqdm.auto import tqdm
 
 
-def _unfixable_overflow_bits(impl: str) -> int:
-    """MuJoCo Warp's overflow bits that no buffer option fixes (its EPA horizon has a fixed size)."""
-    if impl != 'warp':
-        return 0
-    from mujoco.mjx.third_party.mujoco_warp import OverflowType
-
-    return int(OverflowType.EPA_HORIZON)
-
-
 class MJXBackend:
     name = 'mjx'
     on_overflow = 'raise'
@@ -92,14 +83,13 @@ class MJXBackend:
         self.on_overflow = on_overflow
 
     def _check_buffers(self, bits, worlds: int, final: bool = True) -> None:
-        """Raise on overflowed physics buffers (env.check_buffers), or record them (on_overflow='record').
-        MuJoCo Warp's EPA-horizon overflow is always recorded, never raised: no buffer size fixes it (a fixed
-        24 edges), it drops one pair's contact for a substep, and it is rare (1 of 1,600 random-policy scene
-        episodes on an H100), so a long training run should not stop on it; its episodes are counted instead
-        (`last_overflow_episodes`, and `physics_overflow` per episode in the results)."""
+        """Raise on overflowed physics buffers (env.check_buffers), or record them (on_overflow='record'); at
+        the end of a run, count the episodes that overflowed and were kept (`last_overflow_episodes`, and
+        `physics_overflow` per episode in the results): with 'raise', MuJoCo Warp's EPA horizon, which
+        env.check_buffers does not raise on."""
         bits = np.asarray(bits, np.int64)
         if self.on_overflow == 'raise':
-            self.env.check_buffers(bits & ~_unfixable_overflow_bits(getattr(self.env, 'impl', 'jax')), worlds)
+            self.env.check_buffers(bits, worlds)
         if final:
             from envs.interface import overflow_names
 
