@@ -68,17 +68,17 @@ def _launch_size(dim) -> int:
     return int(np.prod(dim)) if isinstance(dim, (tuple, list)) else int(dim)
 
 
-def kernel_modules(mj_model, model=None, naconmax: int | None = None, njmax: int | None = None) -> dict:
-    """{(kernel module, block_dim): kernel name} for every kernel that MuJoCo Warp's forward and step of
+def kernel_modules(mj_model, model=None, naconmax: int | None = None, njmax: int | None = None) -> set:
+    """{(kernel module, block_dim)} for every kernel that MuJoCo Warp's forward and step of
     `mj_model` launch, from a dry run on one world. `model` (the mjx.Model, impl='warp') gives the private
     options the port set on it (e.g. run_rne_postconstraint), which choose kernels."""
     from mujoco.mjx.third_party import mujoco_warp as mjwp
 
-    launched = {}
+    launched = set()
 
     def record(kernel, dim=1, *args, block_dim=None, **kwargs):
         if _launch_size(dim) > 0:  # Warp returns before loading a module for an empty launch
-            launched.setdefault((kernel.module, block_dim), kernel.key)
+            launched.add((kernel.module, block_dim))
 
     def loop_once(condition, while_body, **kwargs):  # the solver's wp.capture_while: one pass reaches every kernel
         while_body(**kwargs)

@@ -54,7 +54,7 @@ def sweep(run_dir: str, flow_steps: list[int], which: str = 'latest', episodes: 
     env_ids = [cfg.task_id.with_task(m['task']).env_id for m in members]
     backend = make_backend(backend_name or cfg.eval_backend, env_ids, episodes, workers,
                            max_envs or cfg.eval_max_envs, mjx_impl=mjx_impl or cfg.eval_mjx_impl)
-    per_step, overflowed = {}, {}  # overflowed: episodes per (step, T) whose physics overflowed (kept, counted)
+    per_step, overflowed = {}, {}  # overflowed: episodes per (step, T, member) whose physics overflowed (kept)
     try:
         for step in steps:
             actor_params = first_params if step == steps[0] else load_actor_params(run_dir, step, ckpt)[2]
@@ -63,8 +63,7 @@ def sweep(run_dir: str, flow_steps: list[int], which: str = 'latest', episodes: 
             t0 = time.perf_counter()
             res = evaluate(backend, agent, actor_params, flow_steps, key, seeds)
             per_step[step] = {T: r['success'].mean(axis=1) for T, r in res.items()}
-            overflowed[step] = {T: r['physics_overflow'].sum(axis=1) if 'physics_overflow' in r else None
-                                for T, r in res.items()}
+            overflowed[step] = {T: np.sum(r.get('physics_overflow', False), axis=-1) for T, r in res.items()}
             print(f'  checkpoint {step}: evaluated T={list(flow_steps)} in {time.perf_counter() - t0:.1f}s', flush=True)
     finally:
         backend.close()
@@ -73,9 +72,8 @@ def sweep(run_dir: str, flow_steps: list[int], which: str = 'latest', episodes: 
     rows = []  # one per member, T and checkpoint
     for step, by_t in per_step.items():
         for T, succ in by_t.items():
-            over = overflowed[step][T]
-            rows += [dict(m, step=step, flow_steps=T, success=float(succ[i]),
-                          **({} if over is None else {'physics_overflow_episodes': int(over[i])}))
+            over = np.broadcast_to(overflowed[step][T], succ.shape)  # 0 where the backend counts none (cpu)
+            rows += [dict(m, step=step, flow_steps=T, success=float(succ[i]), physics_overflow_episodes=int(over[i]))
                      for i, m in enumerate(members)]
     score_steps = steps[-3:]
     score_rows = []  # OGBench score per member and T: mean over the last three evaluated checkpoints
