@@ -24,7 +24,7 @@ collect() {  # logs of the run so far -> $OUT (the run folder without its checkp
   [ -d "$run" ] || return 0
   cp /tmp/runs/$name.log $OUT/ 2>/dev/null || true
   tar czf $OUT/$name.tgz.part -C /tmp/runs --exclude "$name/checkpoints" "$name" 2>/dev/null \
-    && mv $OUT/$name.tgz.part $OUT/$name.tgz
+    && mv $OUT/$name.tgz.part $OUT/$name.tgz || true  # tar fails when a log grows as it reads
 }
 
 if [ "$mode" = start ]; then
