@@ -38,6 +38,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument('--eval-workers', type=int, help='processes for the cpu backend (default: all cores)')
     p.add_argument('--eval-max-envs', type=int,
                    help='cpu backend: OGBench envs alive at once, reused for further episodes (default: what half the free memory holds)')
+    p.add_argument('--eval-overlap', choices=('auto', 'on', 'off'), default='auto',
+                   help='evaluate each checkpoint in a thread while training goes on (same results; default auto: '
+                        'on where training runs on an accelerator and the cpu backend evaluates)')
     p.add_argument('--eval-mjx-impl', choices=['auto', 'jax', 'warp'],
                    help="mjx backend: MJX-JAX in float64 or MuJoCo Warp in float32 (pip install -e '.[warp]'; docs/parity.md); "
                         "default auto: Warp on a GPU where warp-lang is installed, else JAX")
@@ -147,7 +150,8 @@ def main(argv=None) -> int:
         members = cfg.members()
         print(f'VGFM on {cfg.env_id}: {len(members)} members (seeds {list(cfg.seeds)} x alpha {list(cfg.alphas)} x '
               f'tasks {list(cfg.tasks)}), {cfg.steps} steps, run dir {run_dir}', file=sys.stderr)
-        summary = train(cfg, run_dir, resume=args.resume, progress=not args.no_progress)
+        summary = train(cfg, run_dir, resume=args.resume, progress=not args.no_progress,
+                        eval_overlap=args.eval_overlap)
     except (ValueError, RunDirError, ConfigMismatchError, CheckpointError, DatasetMissingError, TrainingDivergedError,
             PhysicsOverflowError) as e:
         return fail(e)

@@ -121,3 +121,84 @@ def test_bfloat16_compute_trains_with_float32_parameters():
     assert all(leaf.dtype == np.float32 for leaf in _leaves(new.actor_params) + _leaves(new.critic_params))
     assert all(np.isfinite(v).all() for v in jax.device_get(metrics).values())
     assert not np.allclose(_leaves(new.actor_params)[0], _leaves(states.actor_params)[0])
+
+
+class _FakeBackend:
+    """Stands in for an evaluation backend: results are a function of the policy's actions on fixed inputs and
+    of the episode seeds, so they tell which parameters were evaluated; each call takes a little while."""
+
+    name = 'fake'
+
+    def __init__(self, obs_dim, fail_at_call=None):
+        self.obs_dim, self.fail_at_call, self.calls = obs_dim, fail_at_call, []
+
+    def run_many(self, policies, actor_params, seeds, key):
+        import threading
+        import time
+
+        self.calls.append(threading.current_thread().name)
+        if self.fail_at_call == len(self.calls):
+            raise RuntimeError('evaluation failed')
+        time.sleep(0.2)
+        m, e = seeds.shape
+        obs = np.linspace(-1, 1, m * e * self.obs_dim, dtype=np.float32).reshape(m, e, self.obs_dim)
+        out = []
+        for policy in policies:
+            actions = np.asarray(policy(actor_params, obs, jax.random.split(key, m)))
+            out.append({'success': (actions[..., 0] > 0).astype(np.float32), 'length': (1 + seeds % 7).astype(np.float32)})
+        return out
+
+    def close(self):
+        pass
+
+
+def _eval_cfg(steps):
+    return RunConfig(env_id='cube-single-play-singletask-task1-v0', seeds=(0, 1), alphas=(3.0,), tasks=(1,),
+                     steps=steps, eval_interval=20, eval_episodes=6, log_interval=10, agent=SMALL)
+
+
+def _eval_rows(run_dir):
+    return [(r['step'], r['member'], r['success'], r['mean_length'])
+            for r in logs.read_rows(os.path.join(run_dir, logs.EVAL_LOG))]
+
+
+def test_evaluation_beside_training_gives_the_results_of_evaluation_in_turn(tmp_path, monkeypatch):
+    import vgfm_mjx.runner as runner
+
+    data = _data(tasks=(1,))
+    backends = []
+    monkeypatch.setattr(runner, 'make_backend', lambda *a, **k: backends.append(_FakeBackend(6)) or backends[-1])
+    runs = {}
+    for overlap in ('off', 'on'):
+        runs[overlap] = str(tmp_path / overlap)
+        train(_eval_cfg(40), runs[overlap], data=data, progress=False, eval_overlap=overlap)
+    assert [b.calls for b in backends] == [['MainThread'] * 2, ['vgfm-eval_0'] * 2]
+    rows = {k: _eval_rows(v) for k, v in runs.items()}
+    assert [r[0] for r in rows['on']] == [20, 20, 40, 40]
+    assert rows['on'] == rows['off']
+    agent = build_agent(SMALL, 6, 2)
+    abstract = jax.eval_shape(lambda: init_members(agent, _eval_cfg(40).members(), (1,)))
+    states = [Checkpointer(v, create=False).restore(40, abstract) for v in runs.values()]
+    for a, b in zip(_leaves(states[0]), _leaves(states[1])):
+        np.testing.assert_array_equal(a, b)
+
+    # A stop after the checkpoint at 20 was saved and before its evaluation ended leaves no rows for 20: resuming
+    # evaluates that checkpoint first.
+    part = str(tmp_path / 'part')
+    train(_eval_cfg(20), part, data=data, progress=False, eval_overlap='on')
+    os.remove(os.path.join(part, logs.EVAL_LOG))
+    summary = train(_eval_cfg(40), part, resume=True, data=data, progress=False, eval_overlap='on')
+    assert _eval_rows(part) == rows['on']
+    assert summary['eval_steps'] == [20, 40]
+    assert backends[-1].calls == ['MainThread', 'vgfm-eval_0']
+
+
+def test_a_failed_evaluation_beside_training_stops_the_run(tmp_path, monkeypatch):
+    import vgfm_mjx.runner as runner
+
+    monkeypatch.setattr(runner, 'make_backend', lambda *a, **k: _FakeBackend(6, fail_at_call=2))
+    run = str(tmp_path / 'run')
+    with pytest.raises(RuntimeError, match='evaluation failed'):
+        train(_eval_cfg(60), run, data=_data(tasks=(1,)), progress=False, eval_overlap='on')
+    assert [r[0] for r in _eval_rows(run)] == [20, 20]  # the one evaluation that ended
+    assert Checkpointer(run, create=False).steps() == [20, 40]  # saved before its evaluation began

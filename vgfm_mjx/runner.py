@@ -4,14 +4,16 @@ from __future__ import annotations
 
 import os
 import sys
+from concurrent.futures import ThreadPoolExecutor
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 from tqdm.auto import tqdm
 
 from vgfm_mjx import logs
 from vgfm_mjx.checkpointing import Checkpointer
-from vgfm_mjx.evaluation import episode_seeds, evaluate, make_backend
+from vgfm_mjx.evaluation import episode_seeds, evaluate, make_backend, resolve_backend, resolve_mjx_impl
 from vgfm_mjx.training import (
     ConfigMismatchError,
     DeviceData,
@@ -63,8 +65,32 @@ def check_run_dir(cfg: RunConfig, run_dir: str, resume: bool) -> int | None:
     return latest
 
 
-def train(cfg: RunConfig, run_dir: str, resume: bool = False, data=None, progress: bool = True) -> dict:
-    """Train all members of `cfg`; returns the summary (also written to run_dir/train_results.json)."""
+EVAL_OVERLAP = ('auto', 'on', 'off')
+
+
+def resolve_eval_overlap(overlap: str, cfg: RunConfig) -> bool:
+    """'auto' -> on where training runs on an accelerator and evaluation on the cpu backend (its OGBench envs
+    step on the host's cores, which training leaves idle), else off: on a CPU both want the same cores, and the
+    mjx backend shares the accelerator with training."""
+    if overlap not in EVAL_OVERLAP:
+        raise ValueError(f'unknown eval overlap {overlap!r}; choose one of {EVAL_OVERLAP}')
+    if overlap != 'auto':
+        return overlap == 'on'
+    if cfg.eval_episodes == 0 or jax.default_backend() == 'cpu':
+        return False
+    return resolve_backend(cfg.eval_backend, cfg.env_id, resolve_mjx_impl(cfg.eval_mjx_impl)) == 'cpu'
+
+
+def train(cfg: RunConfig, run_dir: str, resume: bool = False, data=None, progress: bool = True,
+          eval_overlap: str = 'auto') -> dict:
+    """Train all members of `cfg`; returns the summary (also written to run_dir/train_results.json).
+
+    With `eval_overlap` on (resolve_eval_overlap), the checkpoint of an evaluation step is saved first and its
+    evaluation runs in a thread while training goes on; its rows are written when it ends (at the latest before
+    the next evaluation and at the end). Results are those of the run without overlap: same parameters, starts
+    and keys. A resumed run whose latest checkpoint has no evaluation rows (stopped while it was evaluated)
+    evaluates it first."""
+    overlap = resolve_eval_overlap(eval_overlap, cfg)
     resume_step = check_run_dir(cfg, run_dir, resume)
     os.makedirs(run_dir, exist_ok=True)
     if data is None:
@@ -92,7 +118,43 @@ def train(cfg: RunConfig, run_dir: str, resume: bool = False, data=None, progres
     member_seeds = [m['seed'] for m in members]
     meta = {'config': cfg.to_json(), 'members': members, 'obs_dim': agent.obs_dim, 'action_dim': agent.action_dim}
     bar = tqdm(total=cfg.steps, initial=step, unit='step', dynamic_ncols=True, disable=not progress, file=sys.stderr)
+    executor = ThreadPoolExecutor(1, thread_name_prefix='vgfm-eval') if overlap else None
+    pending = None  # (step, future) of the evaluation running beside training
+
+    def run_eval(at_step, actor_params):
+        seeds = episode_seeds(member_seeds, cfg.eval_episodes, eval_round=at_step)
+        key = jax.random.fold_in(jax.random.PRNGKey(1_000_003), at_step)
+        return evaluate(backend, agent, actor_params, [cfg.agent.flow_steps], key, seeds)[cfg.agent.flow_steps]
+
+    def log_eval(at_step, res):
+        successes[at_step] = res['success'].mean(axis=1)
+        logs.append_rows(eval_log, [
+            _row(at_step, m, {'flow_steps': cfg.agent.flow_steps, 'success': float(res['success'][i].mean()),
+                              'episodes': cfg.eval_episodes, 'mean_length': float(res['length'][i].mean()),
+                              'backend': backend.name,
+                              # episodes whose physics overflowed (MuJoCo Warp's EPA horizon; kept)
+                              'physics_overflow_episodes': int(res['physics_overflow'][i].sum())
+                              if 'physics_overflow' in res else 0})
+            for i, m in enumerate(members)
+        ])
+
+    def finish_pending():
+        nonlocal pending
+        if pending is not None:
+            at_step, future = pending
+            pending = None
+            log_eval(at_step, future.result())
+
     try:
+        if cfg.eval_episodes > 0:
+            bar.set_description('building eval envs')
+            # no episode bar beside the step bar while both run
+            backend = make_backend(cfg.eval_backend, env_ids, cfg.eval_episodes, cfg.eval_workers,
+                                   cfg.eval_max_envs, progress and not overlap, cfg.eval_mjx_impl)
+            bar.set_description('')
+            if resume_step is not None and resume_step not in successes:
+                bar.set_description(f'evaluating {resume_step}')  # stopped while this checkpoint was evaluated
+                log_eval(resume_step, run_eval(resume_step, states.actor_params))
         for n, do_eval in chunk_plan(step, cfg.steps, cfg.log_interval, cfg.eval_interval):
             states, metrics = chunk(states, device_data, n)
             metrics = jax.device_get(metrics)
@@ -108,31 +170,35 @@ def train(cfg: RunConfig, run_dir: str, resume: bool = False, data=None, progres
             logs.append_rows(train_log, [_row(step, m, {k: v[i] for k, v in metrics.items()}) for i, m in enumerate(members)])
             bar.update(n)
             bar.set_postfix(_postfix(metrics, successes), refresh=False)
-            if do_eval:
-                if cfg.eval_episodes > 0:
-                    if backend is None:
-                        bar.set_description('building eval envs')
-                        backend = make_backend(cfg.eval_backend, env_ids, cfg.eval_episodes, cfg.eval_workers,
-                                               cfg.eval_max_envs, progress, cfg.eval_mjx_impl)
-                    bar.set_description('evaluating')
-                    seeds = episode_seeds(member_seeds, cfg.eval_episodes, eval_round=step)
-                    key = jax.random.fold_in(jax.random.PRNGKey(1_000_003), step)
-                    result = evaluate(backend, agent, states.actor_params, [cfg.agent.flow_steps], key, seeds)
-                    res = result[cfg.agent.flow_steps]
-                    successes[step] = res['success'].mean(axis=1)
-                    logs.append_rows(eval_log, [
-                        _row(step, m, {'flow_steps': cfg.agent.flow_steps, 'success': float(res['success'][i].mean()),
-                                       'episodes': cfg.eval_episodes, 'mean_length': float(res['length'][i].mean()),
-                                       'backend': backend.name,
-                                       # episodes whose physics overflowed (MuJoCo Warp's EPA horizon; kept)
-                                       'physics_overflow_episodes': int(res['physics_overflow'][i].sum())
-                                       if 'physics_overflow' in res else 0})
-                        for i, m in enumerate(members)
-                    ])
-                    bar.set_description('')
-                    bar.set_postfix(_postfix(metrics, successes), refresh=True)
+            if not do_eval:
+                continue
+            if cfg.eval_episodes == 0:
                 ckpt.save(step, states, meta)
+            elif overlap:
+                bar.set_description('waiting for the last evaluation' if pending and not pending[1].done() else '')
+                finish_pending()
+                ckpt.save(step, states, meta)
+                # a copy: on an accelerator the next chunk donates (and so frees) the state's buffers
+                params = jax.tree_util.tree_map(jnp.copy, states.actor_params)
+                pending = (step, executor.submit(run_eval, step, params))
+                bar.set_description(f'evaluating {step} beside training')
+            else:
+                bar.set_description('evaluating')
+                log_eval(step, run_eval(step, states.actor_params))
+                bar.set_description('')
+                bar.set_postfix(_postfix(metrics, successes), refresh=True)
+                ckpt.save(step, states, meta)
+        bar.set_description('evaluating' if pending else '')
+        finish_pending()
     finally:
+        if pending is not None:  # training stopped with an evaluation running: keep its rows if it ends well
+            at_step = pending[0]
+            try:
+                finish_pending()
+            except Exception as e:  # the error that stopped training is the one to report
+                print(f'the evaluation of step {at_step} failed too: {e!r}', file=sys.stderr)
+        if executor is not None:
+            executor.shutdown(wait=True)
         bar.close()
         if backend is not None:
             backend.close()
