@@ -14,9 +14,14 @@ sampler, with a_hat* in place of the network, and reports how far the pull moves
 fraction of what it moves at T = 1, next to the exact recursion (they differ only where the final clip acts).
 
     python bench/t_guidance_toy.py [--sigmas 0.05 0.1 0.2 0.5 1.0] [--samples 200000]
+    python bench/t_guidance_toy.py --trained [--steps 20000] [--seeds 4]
 
 It assumes what the network can only approximate (an exact minimiser, a linear critic, Gaussian data), so it
-explains a direction, not a success rate (docs/results.md, the protocol run's T sweep).
+explains a direction, not a success rate (docs/results.md, the protocol run's T sweep). `--trained` checks the
+network: the project's training loop (critic, actor loss, Adam; small networks) on a one-step bandit dataset,
+actions N(0, sigma^2) in 2 dimensions and reward a[0] (every transition terminal, so Q = a[0] is what the critic
+must learn), paired with members trained on reward 0 (same seeds: same initialisation and minibatches). The
+retained guidance is then the executed action's mean a[0], guided minus unguided, over its value at T = 1.
 """
 
 from __future__ import annotations
@@ -25,6 +30,7 @@ import argparse
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from vgfm_mjx.agents.vgfm import VGFM, VGFMConfig
 
@@ -54,6 +60,36 @@ def mean_recursion(agent: ClosedFormVGFM, flow_steps: int) -> float:
     return m
 
 
+def trained_retention(sigma: float, alpha: float, steps: int, seeds: int, flow_steps: list[int], samples: int):
+    """Per seed, the retained value guidance of a trained VGFM actor at each T (see the module docstring), and the
+    guided-minus-unguided shift at T = 1 itself."""
+    from vgfm_mjx.data.ogbench_data import OfflineData
+    from vgfm_mjx.training import DeviceData, RunConfig, build_agent, init_members, make_train_chunk
+
+    n, d = 20_000, 2
+    rng = np.random.default_rng(0)
+    actions = np.clip(rng.normal(0.0, sigma, (n, d)), -1 + 1e-5, 1 - 1e-5).astype(np.float32)
+    obs = np.zeros((n, 1), np.float32)
+    rewards = np.stack([actions[:, 0], np.zeros(n, np.float32)])  # task 1: reward a[0]; task 2: no reward
+    data = OfflineData(observations=obs, actions=actions, next_observations=obs, rewards=rewards,
+                       masks=np.zeros((2, n), np.float32), terminals=np.ones(n, np.float32), tasks=(1, 2))
+    cfg = RunConfig(env_id='cube-single-play-singletask-task1-v0', seeds=tuple(range(seeds)), alphas=(alpha,),
+                    tasks=(1, 2), agent=VGFMConfig(hidden_dims=(128, 128), flow_steps=1, target_flow_steps=1))
+    agent = build_agent(cfg.agent, 1, d)
+    states = init_members(agent, cfg.members(), cfg.tasks)
+    chunk = make_train_chunk(agent)
+    device_data = DeviceData.from_offline(data)
+    for _ in range(steps // 1000):
+        states, _ = chunk(states, device_data, 1000)
+    x = jnp.zeros((samples, 1))
+    out = {}
+    for T in flow_steps:
+        sample = jax.jit(jax.vmap(lambda p, k: agent.sample_actions(p, x, k, T)[:, 0].mean()))
+        means = np.asarray(sample(states.actor_params, jax.random.split(jax.random.PRNGKey(1), seeds * 2)))
+        out[T] = means[:seeds] - means[seeds:]  # task-major member axis: guided seeds first
+    return {T: out[T] / out[1] for T in flow_steps}, out[1]
+
+
 def main():
     p = argparse.ArgumentParser(description=__doc__.split('\n')[0])
     p.add_argument('--sigmas', type=float, nargs='+', default=[0.05, 0.1, 0.2, 0.5, 1.0],
@@ -62,7 +98,18 @@ def main():
     p.add_argument('--samples', type=int, default=200_000)
     p.add_argument('--shift', type=float, default=0.05, help='d g / (2 alpha): the pull at t = 0 (small, so that '
                    'the final clip to [-1, 1] does not act)')
+    p.add_argument('--trained', action='store_true', help='train VGFM actors on a one-step bandit instead')
+    p.add_argument('--steps', type=int, default=20_000, help='--trained: gradient steps')
+    p.add_argument('--seeds', type=int, default=4, help='--trained: seeds')
+    p.add_argument('--alpha', type=float, default=10.0, help='--trained: alpha (the pull at t = 0 is 1/alpha)')
     args = p.parse_args()
+    if args.trained:
+        print(f'trained VGFM (2 x 128, {args.steps} steps, alpha {args.alpha:g}): retained value guidance per seed')
+        for sigma in args.sigmas:
+            r, shift = trained_retention(sigma, args.alpha, args.steps, args.seeds, args.flow_steps, args.samples)
+            print(f'sigma {sigma:g} (shift at T=1 {np.mean(shift):.3f}; the exact minimiser {1 / args.alpha:.3f}): ' + '  '.join(
+                f'T={T}: {np.mean(v):.3f} ± {np.std(v) / np.sqrt(len(v)):.3f}' for T, v in r.items()))
+        return
     obs = jnp.zeros((args.samples, 1))
     key = jax.random.PRNGKey(0)
     print('retained value guidance: mean shift of the executed action by the guidance / the same at T = 1;')
