@@ -85,11 +85,11 @@ def train(cfg: RunConfig, run_dir: str, resume: bool = False, data=None, progres
           eval_overlap: str = 'auto') -> dict:
     """Train all members of `cfg`; returns the summary (also written to run_dir/train_results.json).
 
-    With `eval_overlap` on (resolve_eval_overlap), the checkpoint of an evaluation step is saved first and its
-    evaluation runs in a thread while training goes on; its rows are written when it ends (at the latest before
-    the next evaluation and at the end). Results are those of the run without overlap: same parameters, starts
-    and keys. A resumed run whose latest checkpoint has no evaluation rows (stopped while it was evaluated)
-    evaluates it first."""
+    The checkpoint of an evaluation step is saved before it is evaluated. With `eval_overlap` on
+    (resolve_eval_overlap), the evaluation runs in a thread while training goes on; its rows are written when it
+    ends (at the latest before the next checkpoint and at the end). Results are those of evaluation in turn: same
+    parameters, starts and keys. A resumed run whose latest checkpoint has no evaluation rows (stopped while it
+    was evaluated) evaluates it first."""
     overlap = resolve_eval_overlap(eval_overlap, cfg)
     resume_step = check_run_dir(cfg, run_dir, resume)
     os.makedirs(run_dir, exist_ok=True)
@@ -172,12 +172,12 @@ def train(cfg: RunConfig, run_dir: str, resume: bool = False, data=None, progres
             bar.set_postfix(_postfix(metrics, successes), refresh=False)
             if not do_eval:
                 continue
+            bar.set_description('waiting for the last evaluation' if pending and not pending[1].done() else '')
+            finish_pending()  # before this checkpoint: a resumed run re-evaluates only the checkpoint it resumes from
+            ckpt.save(step, states, meta)
             if cfg.eval_episodes == 0:
-                ckpt.save(step, states, meta)
-            elif overlap:
-                bar.set_description('waiting for the last evaluation' if pending and not pending[1].done() else '')
-                finish_pending()
-                ckpt.save(step, states, meta)
+                continue
+            if overlap:
                 # a copy: on an accelerator the next chunk donates (and so frees) the state's buffers
                 params = jax.tree_util.tree_map(jnp.copy, states.actor_params)
                 pending = (step, executor.submit(run_eval, step, params))
@@ -187,7 +187,6 @@ def train(cfg: RunConfig, run_dir: str, resume: bool = False, data=None, progres
                 log_eval(step, run_eval(step, states.actor_params))
                 bar.set_description('')
                 bar.set_postfix(_postfix(metrics, successes), refresh=True)
-                ckpt.save(step, states, meta)
         bar.set_description('evaluating' if pending else '')
         finish_pending()
     finally:
