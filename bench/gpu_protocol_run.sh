@@ -63,17 +63,15 @@ done
 collect
 # What the run has done so far: the last training row and the evaluations.
 python3 - "$run" <<'EOF' | tee $OUT/status.txt
-import json, sys, os, collections
+import collections, os, sys
+from vgfm_mjx import logs
 run = sys.argv[1]
-def rows(name):
-    path = os.path.join(run, name)
-    return [json.loads(l) for l in open(path)] if os.path.exists(path) else []
-train = rows('train_metrics.jsonl')
+train = logs.read_rows(os.path.join(run, logs.TRAIN_LOG))
 if train:
     last = train[-1]
     print('last train row:', {k: round(v, 3) if isinstance(v, float) else v for k, v in last.items()})
 evals = collections.defaultdict(list)
-for r in rows('eval.jsonl'):
+for r in logs.read_rows(os.path.join(run, logs.EVAL_LOG)):
     evals[r['step']].append(r['success'])
 for step, s in sorted(evals.items()):
     print(f'step {step:>8}: mean success {sum(s) / len(s):.3f} over {len(s)} members:', ' '.join(f'{x:.2f}' for x in s))

@@ -123,13 +123,14 @@ def main():
         for T in args.flow_steps:
             # The same noise with and without the pull: the Euler map is affine in x and the pull enters it additively,
             # so without the final clip every sample moves by the recursion's shift exactly.
-            moved = agent.sample_actions(None, obs, key, T) - unguided.sample_actions(None, obs, key, T)
-            sampled, exact = float(moved.mean()), mean_recursion(agent, T)
-            clipped = float(jnp.mean(jnp.abs(unguided.sample_actions(None, obs, key, T)) >= 1.0))
+            base = unguided.sample_actions(None, obs, key, T)
+            sampled, exact = float((agent.sample_actions(None, obs, key, T) - base).mean()), mean_recursion(agent, T)
+            clipped = float(jnp.mean(jnp.abs(base) >= 1.0))
             if clipped == 0.0 and abs(sampled - exact) > 1e-3 * abs(exact):
                 raise SystemExit(f'sampler and recursion disagree at sigma {sigma}, T {T}: {sampled} vs {exact}')
             cells.append(f'{sampled / ref:8.3f} ({exact / ref:6.3f})')
         print(f'{sigma:>6g} ' + ' '.join(f'{c:>17}' for c in cells))
+
 
 if __name__ == '__main__':
     main()
