@@ -59,6 +59,9 @@ def bench_compiled(agent, data, seeds: int, chunk: int, repeats: int, profile_di
         states, m = compiled(states, device_data)
         jax.block_until_ready(m)
         times.append(time.perf_counter() - t0)
+    # The same members, chunks and keys give the same parameters unless the numerics changed (e.g. an XLA flag that
+    # picks other kernels): compare this across variants of one dtype.
+    checksum = float(sum(np.abs(np.asarray(x, np.float64)).sum() for x in jax.tree.leaves(jax.device_get(states.actor_params))))
     if profile_dir:
         with jax.profiler.trace(profile_dir, create_perfetto_trace=True):
             for _ in range(2):
@@ -67,7 +70,13 @@ def bench_compiled(agent, data, seeds: int, chunk: int, repeats: int, profile_di
     t = float(np.median(times))
     return {'mode': 'compiled', 'variant': VARIANT, 'unroll': unroll, 'seeds': seeds, 'chunk': chunk, 'compile_s': compile_s, 'chunk_s': t,
             'steps_per_s': chunk / t, 'seed_steps_per_s': seeds * chunk / t,
-            'spread': float((max(times) - min(times)) / t), 'finite': bool(np.isfinite(jax.device_get(m['critic/loss'])).all())}
+            'spread': float((max(times) - min(times)) / t), 'actor_param_abs_sum': checksum,
+            'peak_gib': _peak_gib(), 'finite': bool(np.isfinite(jax.device_get(m['critic/loss'])).all())}
+
+
+def _peak_gib():
+    stats = jax.devices()[0].memory_stats() or {}  # None on the CPU
+    return round(stats['peak_bytes_in_use'] / 2**30, 2) if 'peak_bytes_in_use' in stats else None
 
 
 def bench_reference_loop(agent, data, steps: int) -> dict:

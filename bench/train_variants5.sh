@@ -1,0 +1,23 @@
+#!/usr/bin/env bash
+# Fifth round: XLA's command-buffer scheduling. By default (LHS) XLA makes every command of a CUDA graph depend
+# on the one before, so independent kernels of the update (the TD target's actor chain, the critic's forward,
+# the actor loss's forward) run one after another; CONCURRENT lets the graph follow the buffer dependencies.
+# One device call, nothing carried; default first, so every call holds its own baseline. VARIANTS picks a
+# subset, SEEDS the seed counts, REF_STEPS the reference loop's steps (0: none).
+set -u
+export PYTHONUNBUFFERED=1
+J=$OUT/train_throughput5.jsonl
+nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee $OUT/gpu.txt
+B="python bench/train_throughput.py --json $J --repeats 2 --chunk 500 --seeds ${SEEDS:-1 8 40}"
+CB=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,DYNAMIC_SLICE_FUSION
+declare -A XF=([default]="" [concurrent]="--xla_gpu_command_buffer_scheduling_mode=CONCURRENT"
+               [concurrent-while]="--xla_gpu_command_buffer_scheduling_mode=CONCURRENT --xla_gpu_enable_command_buffer=$CB,WHILE,CONDITIONAL"
+               [concurrent-unroll]="--xla_gpu_command_buffer_scheduling_mode=CONCURRENT --xla_gpu_enable_command_buffer=$CB,WHILE,CONDITIONAL --xla_gpu_command_buffer_unroll_loops=true"
+               [bf16-act]="" [bf16-concurrent]="--xla_gpu_command_buffer_scheduling_mode=CONCURRENT")
+declare -A FLAGS=([bf16-act]="--compute-dtype bfloat16" [bf16-concurrent]="--compute-dtype bfloat16")
+ref=${REF_STEPS:-3000}
+for v in ${VARIANTS:-default concurrent concurrent-while concurrent-unroll bf16-act bf16-concurrent}; do
+  XLA_FLAGS="${XF[$v]}" BENCH_VARIANT=$v $B --reference-steps $ref ${FLAGS[$v]:-} 2>&1 | grep -v Warn | tail -6
+  ref=0  # the reference loop runs once, in the first (default) variant's process
+done
+python bench/table.py $J
