@@ -16,7 +16,7 @@ declare -A XF=([default]="" [concurrent]="--xla_gpu_command_buffer_scheduling_mo
                [bf16-act]="" [bf16-concurrent]="--xla_gpu_command_buffer_scheduling_mode=CONCURRENT")
 declare -A FLAGS=([bf16-act]="--compute-dtype bfloat16" [bf16-concurrent]="--compute-dtype bfloat16")
 ref=${REF_STEPS:-3000}
-for v in ${VARIANTS:-default concurrent concurrent-while concurrent-unroll bf16-act bf16-concurrent}; do
+for v in ${VARIANTS:-default concurrent concurrent-while bf16-act bf16-concurrent concurrent-unroll}; do
   XLA_FLAGS="${XF[$v]}" BENCH_VARIANT=$v $B --reference-steps $ref ${FLAGS[$v]:-} 2>&1 | grep -v Warn | tail -6
   ref=0  # the reference loop runs once, in the first (default) variant's process
 done
