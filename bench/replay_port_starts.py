@@ -38,7 +38,7 @@ def port_start(reset, task: int, seed: int):
     state = reset(jax.random.PRNGKey(np.uint32(seed)), task - 1)
     start = {'qpos': np.asarray(state.data.qpos, np.float64), 'qvel': np.asarray(state.data.qvel, np.float64),
              'ctrl': np.asarray(state.data.ctrl, np.float64), 'qacc_warmstart': np.asarray(state.data.qacc_warmstart, np.float64),
-             'obs': np.asarray(state.obs, np.float64)}
+             'cfrc_ext': np.asarray(state.data.cfrc_ext, np.float64), 'obs': np.asarray(state.obs, np.float64)}
     if 'button_states' in state.extras:  # scene
         start['button_states'] = np.asarray(state.extras['button_states'], np.int64)
     return start
@@ -53,6 +53,9 @@ def ogbench_at(ref, start: dict, seed: int) -> np.ndarray:
     d.qacc_warmstart[:] = start['qacc_warmstart']
     buttons = (start['button_states'],) if 'button_states' in start else ()  # scene: its locks follow them
     ref.unwrapped.set_state(start['qpos'], start['qvel'], *buttons)  # and mj_forward
+    # The gripper-contact feature reads cfrc_ext, which mj_forward leaves alone: a reset's value is the one its goal
+    # pass left (OGBench's from its own draw for this seed, the port's from its own), so it comes from the port too.
+    d.cfrc_ext[:] = start['cfrc_ext']
     return ref.unwrapped.compute_observation()
 
 

@@ -150,6 +150,8 @@ def test_replay_port_starts_puts_ogbench_at_the_ports_reset(tmp_path, env_id):
         for s, start in zip((11, 12), starts):
             ob = rps.ogbench_at(port.reference, start, s)
             assert np.abs(ob - start['obs']).max() < 1e-9
+            # the contact feature's cfrc_ext is the port's too (a reset leaves its own draw's goal-pass value there)
+            np.testing.assert_array_equal(port.reference.unwrapped._data.cfrc_ext, start['cfrc_ext'])
             if 'button_states' in start:  # task 3 starts with [1, 0]: OGBench's locks follow the port's buttons
                 from envs.scene import lock_damping
 
