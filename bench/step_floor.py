@@ -1,0 +1,149 @@
+"""How far the training step is from its floor: XLA's own count of the step's floating-point operations and of the
+bytes its kernels move (the compiled module's cost analysis, after fusion), next to the device's two ceilings
+measured here (a large device-to-device copy; a large matrix product at the step's precision), and the step's
+measured time. Parts: the whole step (one vmapped gradient step, batch sampling included), the gradients alone,
+and the optimiser with the Polyak update alone. Paper sizes, cube-single shapes, as bench/train_throughput.py.
+
+  python bench/step_floor.py --seeds 8 40 [--compute-dtype bfloat16] [--json FILE]
+
+time_flops = flops / matmul rate, time_bytes = bytes / copy bandwidth; the larger is the part's floor (no kernel
+schedule of these bytes and operations runs much faster). Measured over floor is the gap. Prints one table last.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+import optax  # noqa: E402
+
+from bench.train_throughput import synthetic_data  # noqa: E402
+from vgfm_mjx.agents.vgfm import VGFM, VGFMConfig  # noqa: E402
+from vgfm_mjx.training import DeviceData, init_members, make_train_chunk, sample_batch  # noqa: E402
+
+
+def _median_time(fn, *args, repeats: int = 5) -> float:
+    jax.block_until_ready(fn(*args))  # warm-up (and compilation)
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times))
+
+
+def ceilings(copy_mib: int, matmul_n: int, dtype) -> dict:
+    """Copy bandwidth (bytes read + written per second) and the matrix-product rate (flop/s) at `dtype`."""
+    n = copy_mib * 2**20 // 4
+    x = jax.random.normal(jax.random.PRNGKey(0), (n,), jnp.float32)
+    copy = jax.jit(lambda v: v * 1.0001)  # one read, one write; not an identity XLA could elide
+    bandwidth = 2 * 4 * n / _median_time(copy, x)
+    a = jax.random.normal(jax.random.PRNGKey(1), (matmul_n, matmul_n), jnp.float32).astype(dtype)
+    b = jax.random.normal(jax.random.PRNGKey(2), (matmul_n, matmul_n), jnp.float32).astype(dtype)
+    matmul = jax.jit(lambda p, q: p @ q)
+    rate = 2 * matmul_n**3 / _median_time(matmul, a, b)
+    return {'copy_bytes_per_s': bandwidth, 'matmul_flop_per_s': rate}
+
+
+def _cost(compiled) -> tuple[float, float]:
+    cost = compiled.cost_analysis()
+    if isinstance(cost, (list, tuple)):  # older jax: one dict per module
+        cost = cost[0]
+    return float(cost.get('flops', 0.0)), float(cost.get('bytes accessed', 0.0))
+
+
+def parts(agent: VGFM, seeds: int, data: DeviceData, chunk: int) -> list[dict]:
+    members = [dict(member=i, seed=i, alpha=500.0, task=1) for i in range(seeds)]
+    states = init_members(agent, members, (1,))
+    keys = jax.random.split(jax.random.PRNGKey(3), seeds)
+    batches = jax.vmap(lambda k, s: sample_batch(data, k, s.task, agent.config.batch_size))(keys, states)
+
+    def gradients(states, batches, keys):
+        return jax.vmap(agent.gradients)(states, batches, keys)[:2]
+
+    def optimiser(states, grads):  # what VGFM.update does after the gradients
+        def one(state, actor_grads, critic_grads):
+            critic_updates, critic_opt = agent.critic_tx.update(critic_grads, state.critic_opt_state)
+            critic_params = optax.apply_updates(state.critic_params, critic_updates)
+            actor_updates, actor_opt = agent.actor_tx.update(actor_grads, state.actor_opt_state)
+            target = optax.incremental_update(critic_params, state.target_critic_params, agent.config.tau)
+            return (optax.apply_updates(state.actor_params, actor_updates), critic_params, target, actor_opt, critic_opt)
+        return jax.vmap(one)(states, *grads)
+
+    rows = []
+    one_step = make_train_chunk(agent).lower(states, data, 1).compile()  # a one-step scan: XLA drops the loop
+    flops, nbytes = _cost(one_step)
+    chunk_fn = make_train_chunk(agent).lower(states, data, chunk).compile()
+    run = jax.tree.map(jnp.copy, states)  # the chunk donates its states on an accelerator: thread a copy through
+    times = []
+    for _ in range(4):  # the first is a warm-up
+        t0 = time.perf_counter()
+        run, m = chunk_fn(run, data)
+        jax.block_until_ready(m)
+        times.append(time.perf_counter() - t0)
+    t = float(np.median(times[1:])) / chunk
+    rows.append({'part': 'step', 'seeds': seeds, 'flops': flops, 'bytes': nbytes, 'measured_s': t})
+
+    grads_fn = jax.jit(gradients).lower(states, batches, keys).compile()
+    flops, nbytes = _cost(grads_fn)
+    rows.append({'part': 'gradients', 'seeds': seeds, 'flops': flops, 'bytes': nbytes,
+                 'measured_s': _median_time(grads_fn, states, batches, keys)})
+    grads = grads_fn(states, batches, keys)
+    opt_fn = jax.jit(optimiser).lower(states, grads).compile()
+    flops, nbytes = _cost(opt_fn)
+    rows.append({'part': 'optimiser+polyak', 'seeds': seeds, 'flops': flops, 'bytes': nbytes,
+                 'measured_s': _median_time(opt_fn, states, grads)})
+    return rows
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument('--seeds', type=int, nargs='+', default=[8, 40])
+    p.add_argument('--compute-dtype', default='float32', choices=['float32', 'bfloat16'])
+    p.add_argument('--hidden', type=int, nargs='+', default=[512, 512, 512, 512])
+    p.add_argument('--dataset-size', type=int, default=1_000_000)
+    p.add_argument('--chunk', type=int, default=500, help='steps of the timed scan chunk')
+    p.add_argument('--copy-mib', type=int, default=2048, help='size of the bandwidth probe')
+    p.add_argument('--matmul-n', type=int, default=8192, help='size of the matrix-product probe')
+    p.add_argument('--json', help='append the rows here (JSON lines)')
+    args = p.parse_args()
+
+    agent = VGFM(VGFMConfig(hidden_dims=tuple(args.hidden), compute_dtype=args.compute_dtype), obs_dim=28, action_dim=5)
+    data = DeviceData.from_offline(synthetic_data(args.dataset_size, 28, 5))
+    device = jax.devices()[0]
+    print(f'device: {device.device_kind} ({jax.default_backend()}), jax {jax.__version__}, '
+          f'XLA_FLAGS={os.environ.get("XLA_FLAGS", "")!r}', flush=True)
+    ceil = ceilings(args.copy_mib, args.matmul_n, jnp.dtype(args.compute_dtype))
+    print(json.dumps(ceil), flush=True)
+    rows = []
+    for s in args.seeds:
+        for r in parts(agent, s, data, args.chunk):
+            r.update(compute_dtype=args.compute_dtype, time_flops_s=r['flops'] / ceil['matmul_flop_per_s'],
+                     time_bytes_s=r['bytes'] / ceil['copy_bytes_per_s'])
+            r['floor_s'] = max(r['time_flops_s'], r['time_bytes_s'])
+            rows.append(r)
+            print(json.dumps(r), flush=True)
+    if args.json:
+        with open(args.json, 'a') as f:
+            for r in rows:
+                f.write(json.dumps({'device': device.device_kind, 'jax': jax.__version__,
+                                    'xla_flags': os.environ.get('XLA_FLAGS', ''), **ceil, **r}) + '\n')
+    print(f"\ncopy {ceil['copy_bytes_per_s'] / 1e12:.2f} TB/s, {args.compute_dtype} matmul "
+          f"{ceil['matmul_flop_per_s'] / 1e12:.0f} TFLOP/s ({device.device_kind})")
+    print(f'{"part":<18}{"seeds":>6}{"GFLOP":>9}{"GB":>8}{"t_flops ms":>12}{"t_bytes ms":>12}{"measured ms":>13}{"x floor":>9}')
+    for r in rows:
+        print(f"{r['part']:<18}{r['seeds']:>6}{r['flops'] / 1e9:>9.1f}{r['bytes'] / 1e9:>8.2f}{r['time_flops_s'] * 1e3:>12.3f}"
+              f"{r['time_bytes_s'] * 1e3:>12.3f}{r['measured_s'] * 1e3:>13.3f}{r['measured_s'] / r['floor_s']:>9.2f}")
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
