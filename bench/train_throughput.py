@@ -23,7 +23,7 @@ import numpy as np  # noqa: E402
 
 from vgfm_mjx.agents.vgfm import VGFM, Batch, VGFMConfig  # noqa: E402
 from vgfm_mjx.data.ogbench_data import OfflineData  # noqa: E402
-from vgfm_mjx.training import DeviceData, init_members, make_train_chunk  # noqa: E402
+from vgfm_mjx.training import DeviceData, gpu_chunk_compiler_options, init_members, make_train_chunk  # noqa: E402
 
 
 VARIANT = os.environ.get('BENCH_VARIANT', 'default')
@@ -43,11 +43,12 @@ def synthetic_data(n: int, obs_dim: int, action_dim: int, seed: int = 0) -> Offl
     )
 
 
-def bench_compiled(agent, data, seeds: int, chunk: int, repeats: int, profile_dir: str | None = None, unroll: int = 1) -> dict:
+def bench_compiled(agent, data, seeds: int, chunk: int, repeats: int, profile_dir: str | None = None, unroll: int = 1,
+                   compiler_options: dict | None = None) -> dict:
     members = [dict(member=i, seed=i, alpha=500.0, task=1) for i in range(seeds)]
     states = init_members(agent, members, (1,))
     device_data = DeviceData.from_offline(data)
-    chunk_fn = make_train_chunk(agent, unroll=unroll)
+    chunk_fn = make_train_chunk(agent, unroll=unroll, compiler_options=compiler_options)
     t0 = time.perf_counter()
     compiled = chunk_fn.lower(states, device_data, chunk).compile()
     compile_s = time.perf_counter() - t0
@@ -68,7 +69,7 @@ def bench_compiled(agent, data, seeds: int, chunk: int, repeats: int, profile_di
                 states, m = compiled(states, device_data)
             jax.block_until_ready(m)
     t = float(np.median(times))
-    return {'mode': 'compiled', 'variant': VARIANT, 'unroll': unroll, 'seeds': seeds, 'chunk': chunk, 'compile_s': compile_s, 'chunk_s': t,
+    return {'mode': 'compiled', 'variant': VARIANT, 'unroll': unroll, 'compiler_options': compiler_options or {}, 'seeds': seeds, 'chunk': chunk, 'compile_s': compile_s, 'chunk_s': t,
             'steps_per_s': chunk / t, 'seed_steps_per_s': seeds * chunk / t,
             'spread': float((max(times) - min(times)) / t), 'actor_param_abs_sum': checksum,
             'peak_gib': _peak_gib(), 'finite': bool(np.isfinite(jax.device_get(m['critic/loss'])).all())}
@@ -128,6 +129,8 @@ def main() -> int:
     p.add_argument('--fused-critic-pass', action='store_true', help='VGFMConfig.fused_critic_pass: one online-critic pass for both losses')
     p.add_argument('--prng', default=None, help="jax_default_prng_impl (e.g. rbg)")
     p.add_argument('--profile', help='write a perfetto trace of the first --seeds value here')
+    p.add_argument('--train-defaults', action='store_true',
+                   help="compile the chunk with train.py's XLA options (training.gpu_chunk_compiler_options)")
     p.add_argument('--json', help='append the rows here (JSON lines)')
     args = p.parse_args()
 
@@ -143,7 +146,9 @@ def main() -> int:
     print(f'device: {device.device_kind} ({jax.default_backend()}), jax {jax.__version__}', flush=True)
     rows = []
     for i, s in enumerate(args.seeds):
-        rows.append(bench_compiled(agent, data, s, args.chunk, args.repeats, args.profile if i == 0 else None, args.unroll))
+        options = gpu_chunk_compiler_options() if args.train_defaults else None
+        rows.append(bench_compiled(agent, data, s, args.chunk, args.repeats, args.profile if i == 0 else None, args.unroll,
+                                   options))
         print(json.dumps(rows[-1]), flush=True)
     if args.reference_steps:
         rows.append(bench_reference_loop(agent, data, args.reference_steps))
@@ -154,7 +159,8 @@ def main() -> int:
                 f.write(json.dumps({'device': device.device_kind, 'jax': jax.__version__, 'xla_flags': os.environ.get('XLA_FLAGS', ''), **r}) + '\n')
     ref = next((r for r in rows if r['mode'] == 'reference-loop'), None)
     one = next((r for r in rows if r['mode'] == 'compiled' and r['seeds'] == 1), None)
-    print(f'\nvariant {VARIANT}, unroll {args.unroll}, XLA_FLAGS={os.environ.get("XLA_FLAGS", "")!r}')
+    print(f'\nvariant {VARIANT}, unroll {args.unroll}, XLA_FLAGS={os.environ.get("XLA_FLAGS", "")!r}, '
+          f'chunk compiler_options={rows[0].get("compiler_options", {}) if rows else {}}')
     print(f'{"mode":<15}{"seeds":>6}{"steps/s":>10}{"seed-steps/s":>14}{"compile s":>11}{"vs 1 seed":>11}{"vs ref":>9}')
     for r in rows:
         vs1 = f"{r['seed_steps_per_s'] / one['seed_steps_per_s']:.2f}x" if one else '-'

@@ -15,7 +15,11 @@ declare -A XF=([default]="" [concurrent]="--xla_gpu_command_buffer_scheduling_mo
                [concurrent-while]="--xla_gpu_command_buffer_scheduling_mode=CONCURRENT --xla_gpu_enable_command_buffer=$CB,WHILE,CONDITIONAL"
                [concurrent-unroll]="--xla_gpu_command_buffer_scheduling_mode=CONCURRENT --xla_gpu_enable_command_buffer=$CB,WHILE,CONDITIONAL --xla_gpu_command_buffer_unroll_loops=true"
                [bf16-act]="" [bf16-concurrent]="--xla_gpu_command_buffer_scheduling_mode=CONCURRENT")
-declare -A FLAGS=([bf16-act]="--compute-dtype bfloat16" [bf16-concurrent]="--compute-dtype bfloat16")
+# train-default: the chunk compiled with train.py's own options (CONCURRENT through jax.jit's compiler_options on a
+# GPU, not XLA_FLAGS); it should time and sum as `concurrent` does.
+XF[train-default]=""; XF[bf16-train-default]=""
+declare -A FLAGS=([bf16-act]="--compute-dtype bfloat16" [bf16-concurrent]="--compute-dtype bfloat16"
+                  [train-default]="--train-defaults" [bf16-train-default]="--compute-dtype bfloat16 --train-defaults")
 ref=${REF_STEPS:-3000}
 for v in ${VARIANTS:-default concurrent concurrent-while bf16-act bf16-concurrent concurrent-unroll}; do
   XLA_FLAGS="${XF[$v]}" BENCH_VARIANT=$v $B --reference-steps $ref ${FLAGS[$v]:-} 2>&1 | grep -v Warn | tail -6

@@ -123,6 +123,33 @@ def test_bfloat16_compute_trains_with_float32_parameters():
     assert not np.allclose(_leaves(new.actor_params)[0], _leaves(states.actor_params)[0])
 
 
+
+def test_train_chunk_compiler_options_concurrent_on_gpu_only_and_yield_to_xla_flags(monkeypatch):
+    from vgfm_mjx import training
+
+    monkeypatch.delenv('XLA_FLAGS', raising=False)
+    assert training.gpu_chunk_compiler_options() == {}  # this CPU: XLA's defaults
+    monkeypatch.setattr(training.jax, 'default_backend', lambda: 'gpu')
+    assert training.gpu_chunk_compiler_options() == {training.SCHEDULING_FLAG: 'CONCURRENT'}
+    monkeypatch.setenv('XLA_FLAGS', f'--{training.SCHEDULING_FLAG}=LHS')  # the user's choice wins
+    assert training.gpu_chunk_compiler_options() == {}
+
+
+def test_train_chunk_accepts_the_gpu_scheduling_option():
+    # XLA checks option names and values on every backend, so a misspelt option fails here as it would on a GPU;
+    # on the CPU the scheduling of CUDA graphs does not apply and the result is unchanged.
+    from vgfm_mjx.training import SCHEDULING_FLAG
+
+    agent = build_agent(SMALL, 6, 2)
+    data = DeviceData.from_offline(_data())
+    states = init_members(agent, [dict(member=0, seed=0, alpha=1.0, task=1)], (1, 2))
+    plain, _ = make_train_chunk(agent)(states, data, 5)
+    concurrent, _ = make_train_chunk(agent, compiler_options={SCHEDULING_FLAG: 'CONCURRENT'})(states, data, 5)
+    for a, b in zip(_leaves(plain), _leaves(concurrent)):
+        np.testing.assert_array_equal(a, b)
+    with pytest.raises(Exception, match='not a valid enum value'):
+        make_train_chunk(agent, compiler_options={SCHEDULING_FLAG: 'CONCURENT'})(states, data, 5)
+
 class _FakeBackend:
     """Stands in for an evaluation backend: results are a function of the policy's actions on fixed inputs and
     of the episode seeds, so they tell which parameters were evaluated; each call takes a little while."""

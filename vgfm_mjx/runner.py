@@ -22,6 +22,7 @@ from vgfm_mjx.training import (
     build_agent,
     chunk_plan,
     config_differences,
+    gpu_chunk_compiler_options,
     init_members,
     make_train_chunk,
     ogbench_score,
@@ -112,7 +113,7 @@ def train(cfg: RunConfig, run_dir: str, resume: bool = False, data=None, progres
         logs.truncate_after(eval_log, step)
     successes = _successes_by_step(logs.read_rows(eval_log), cfg.agent.flow_steps, len(members))
 
-    chunk = make_train_chunk(agent)
+    chunk = make_train_chunk(agent, compiler_options=gpu_chunk_compiler_options())
     backend = None
     env_ids = [cfg.task_id.with_task(m['task']).env_id for m in members]
     member_seeds = [m['seed'] for m in members]

@@ -128,10 +128,28 @@ def init_members(agent: VGFM, members: list[dict], tasks: tuple[int, ...]):
     return jax.jit(jax.vmap(agent.init))(keys, alphas, task_rows)
 
 
-def make_train_chunk(agent: VGFM, unroll: int = 1):
+SCHEDULING_FLAG = 'xla_gpu_command_buffer_scheduling_mode'
+
+
+def gpu_chunk_compiler_options() -> dict:
+    """XLA options train.py compiles its training chunk with: on a GPU, CONCURRENT command-buffer scheduling.
+
+    XLA's default (LHS) makes each command of a CUDA graph wait for the one before, so the update's independent
+    chains (the TD target's actor calls, the critic's forward, the actor loss) run one after another. CONCURRENT
+    lets the graph follow the data dependencies: on an H100, 1.17x at 1 seed, 1.07x at 8, 1.03x at 40 (float32)
+    and 1.11x at 8 seeds in bfloat16, with parameters equal to rounding (docs/benchmarks.md, session 52). Only the
+    training chunk gets it: evaluation (MuJoCo Warp's FFI calls among others) keeps XLA's default. A mode the user
+    sets in XLA_FLAGS wins; nothing is set on other backends."""
+    if jax.default_backend() != 'gpu' or SCHEDULING_FLAG in os.environ.get('XLA_FLAGS', ''):
+        return {}
+    return {SCHEDULING_FLAG: 'CONCURRENT'}
+
+
+def make_train_chunk(agent: VGFM, unroll: int = 1, compiler_options: dict | None = None):
     """jit: (states, data, num_steps) -> (states, per-member metrics averaged over the chunk).
 
-    `unroll` > 1 unrolls that many steps per loop iteration (a speed knob; results are unchanged)."""
+    `unroll` > 1 unrolls that many steps per loop iteration (a speed knob; results are unchanged).
+    `compiler_options`: XLA options of this jit alone (e.g. gpu_chunk_compiler_options())."""
     batch_size = agent.config.batch_size
 
     def member_step(data, state):
@@ -147,7 +165,7 @@ def make_train_chunk(agent: VGFM, unroll: int = 1):
         return states, jax.tree.map(lambda x: x.mean(axis=0), infos)
 
     donate = () if jax.default_backend() == 'cpu' else (0,)  # CPU cannot donate; avoid its warning
-    return jax.jit(chunk, static_argnums=2, donate_argnums=donate)
+    return jax.jit(chunk, static_argnums=2, donate_argnums=donate, compiler_options=compiler_options or None)
 
 
 def chunk_plan(start: int, steps: int, log_interval: int, eval_interval: int) -> list[tuple[int, bool]]:
