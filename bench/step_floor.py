@@ -25,7 +25,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 import optax  # noqa: E402
 
-from bench.train_throughput import synthetic_data  # noqa: E402
+from bench.train_throughput import bench_compiled, synthetic_data  # noqa: E402
 from vgfm_mjx.agents.vgfm import VGFM, VGFMConfig  # noqa: E402
 from vgfm_mjx.training import DeviceData, init_members, make_train_chunk, sample_batch  # noqa: E402
 
@@ -60,7 +60,8 @@ def _cost(compiled) -> tuple[float, float]:
     return float(cost.get('flops', 0.0)), float(cost.get('bytes accessed', 0.0))
 
 
-def parts(agent: VGFM, seeds: int, data: DeviceData, chunk: int) -> list[dict]:
+def parts(agent: VGFM, seeds: int, offline, chunk: int) -> list[dict]:
+    data = DeviceData.from_offline(offline)
     members = [dict(member=i, seed=i, alpha=500.0, task=1) for i in range(seeds)]
     states = init_members(agent, members, (1,))
     keys = jax.random.split(jax.random.PRNGKey(3), seeds)
@@ -81,15 +82,7 @@ def parts(agent: VGFM, seeds: int, data: DeviceData, chunk: int) -> list[dict]:
     rows = []
     one_step = make_train_chunk(agent).lower(states, data, 1).compile()  # a one-step scan: XLA drops the loop
     flops, nbytes = _cost(one_step)
-    chunk_fn = make_train_chunk(agent).lower(states, data, chunk).compile()
-    run = jax.tree.map(jnp.copy, states)  # the chunk donates its states on an accelerator: thread a copy through
-    times = []
-    for _ in range(4):  # the first is a warm-up
-        t0 = time.perf_counter()
-        run, m = chunk_fn(run, data)
-        jax.block_until_ready(m)
-        times.append(time.perf_counter() - t0)
-    t = float(np.median(times[1:])) / chunk
+    t = bench_compiled(agent, offline, seeds, chunk, repeats=3)['chunk_s'] / chunk  # the scanned loop, as timed there
     rows.append({'part': 'step', 'seeds': seeds, 'flops': flops, 'bytes': nbytes, 'measured_s': t})
 
     grads_fn = jax.jit(gradients).lower(states, batches, keys).compile()
@@ -117,7 +110,7 @@ def main() -> int:
     args = p.parse_args()
 
     agent = VGFM(VGFMConfig(hidden_dims=tuple(args.hidden), compute_dtype=args.compute_dtype), obs_dim=28, action_dim=5)
-    data = DeviceData.from_offline(synthetic_data(args.dataset_size, 28, 5))
+    offline = synthetic_data(args.dataset_size, 28, 5)
     device = jax.devices()[0]
     print(f'device: {device.device_kind} ({jax.default_backend()}), jax {jax.__version__}, '
           f'XLA_FLAGS={os.environ.get("XLA_FLAGS", "")!r}', flush=True)
@@ -125,7 +118,7 @@ def main() -> int:
     print(json.dumps(ceil), flush=True)
     rows = []
     for s in args.seeds:
-        for r in parts(agent, s, data, args.chunk):
+        for r in parts(agent, s, offline, args.chunk):
             r.update(compute_dtype=args.compute_dtype, time_flops_s=r['flops'] / ceil['matmul_flop_per_s'],
                      time_bytes_s=r['bytes'] / ceil['copy_bytes_per_s'])
             r['floor_s'] = max(r['time_flops_s'], r['time_bytes_s'])

@@ -145,8 +145,8 @@ def main() -> int:
     device = jax.devices()[0]
     print(f'device: {device.device_kind} ({jax.default_backend()}), jax {jax.__version__}', flush=True)
     rows = []
+    options = gpu_chunk_compiler_options() if args.train_defaults else None
     for i, s in enumerate(args.seeds):
-        options = gpu_chunk_compiler_options() if args.train_defaults else None
         rows.append(bench_compiled(agent, data, s, args.chunk, args.repeats, args.profile if i == 0 else None, args.unroll,
                                    options))
         print(json.dumps(rows[-1]), flush=True)

@@ -123,7 +123,6 @@ def test_bfloat16_compute_trains_with_float32_parameters():
     assert not np.allclose(_leaves(new.actor_params)[0], _leaves(states.actor_params)[0])
 
 
-
 def test_train_chunk_compiler_options_concurrent_on_gpu_only_and_yield_to_xla_flags(monkeypatch):
     from vgfm_mjx import training
 
@@ -149,6 +148,7 @@ def test_train_chunk_accepts_the_gpu_scheduling_option():
         np.testing.assert_array_equal(a, b)
     with pytest.raises(Exception, match='not a valid enum value'):
         make_train_chunk(agent, compiler_options={SCHEDULING_FLAG: 'CONCURENT'})(states, data, 5)
+
 
 class _FakeBackend:
     """Stands in for an evaluation backend: results are a function of the policy's actions on fixed inputs and
