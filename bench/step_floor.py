@@ -23,7 +23,6 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
-import optax  # noqa: E402
 
 from bench.train_throughput import bench_compiled, synthetic_data  # noqa: E402
 from vgfm_mjx.agents.vgfm import VGFM, VGFMConfig  # noqa: E402
@@ -71,13 +70,7 @@ def parts(agent: VGFM, seeds: int, offline, chunk: int) -> list[dict]:
         return jax.vmap(agent.gradients)(states, batches, keys)[:2]
 
     def optimiser(states, grads):  # what VGFM.update does after the gradients
-        def one(state, actor_grads, critic_grads):
-            critic_updates, critic_opt = agent.critic_tx.update(critic_grads, state.critic_opt_state)
-            critic_params = optax.apply_updates(state.critic_params, critic_updates)
-            actor_updates, actor_opt = agent.actor_tx.update(actor_grads, state.actor_opt_state)
-            target = optax.incremental_update(critic_params, state.target_critic_params, agent.config.tau)
-            return (optax.apply_updates(state.actor_params, actor_updates), critic_params, target, actor_opt, critic_opt)
-        return jax.vmap(one)(states, *grads)
+        return jax.vmap(agent.apply_gradients)(states, *grads)
 
     rows = []
     one_step = make_train_chunk(agent).lower(states, data, 1).compile()  # a one-step scan: XLA drops the loop

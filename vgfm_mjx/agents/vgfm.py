@@ -337,13 +337,17 @@ class VGFM:
     def update(self, state: TrainState, batch: Batch, key) -> tuple[TrainState, dict]:
         """One gradient step of critic and actor from the same state (FQL's joint update order)."""
         actor_grads, critic_grads, info = self.gradients(state, batch, key)
+        return self.apply_gradients(state, actor_grads, critic_grads), info
+
+    def apply_gradients(self, state: TrainState, actor_grads, critic_grads) -> TrainState:
+        """Adam on actor and critic, then the Polyak update of the target critic."""
         critic_updates, critic_opt_state = self.critic_tx.update(critic_grads, state.critic_opt_state)
         critic_params = optax.apply_updates(state.critic_params, critic_updates)
         actor_updates, actor_opt_state = self.actor_tx.update(actor_grads, state.actor_opt_state)
         actor_params = optax.apply_updates(state.actor_params, actor_updates)
         target = optax.incremental_update(critic_params, state.target_critic_params, self.config.tau)
 
-        new_state = state.replace(
+        return state.replace(
             step=state.step + 1,
             actor_params=actor_params,
             critic_params=critic_params,
@@ -351,4 +355,3 @@ class VGFM:
             actor_opt_state=actor_opt_state,
             critic_opt_state=critic_opt_state,
         )
-        return new_state, info
