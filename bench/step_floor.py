@@ -4,7 +4,11 @@ measured here (a large device-to-device copy; a large matrix product at the step
 measured time. Parts: the whole step (one vmapped gradient step, batch sampling included), the gradients alone,
 and the optimiser with the Polyak update alone. Paper sizes, cube-single shapes, as bench/train_throughput.py.
 
-  python bench/step_floor.py --seeds 8 40 [--compute-dtype bfloat16] [--json FILE]
+  python bench/step_floor.py --seeds 8 40 [--compute-dtype bfloat16] [--json FILE] [--parts step]
+                              [--train-defaults] [--hlo-dir DIR]
+
+--train-defaults compiles the timed chunk and the counted step with train.py's XLA options; --hlo-dir writes the
+counted step's optimized HLO (bytes per source scope: bench/trace_summary.py --hlo FILE).
 
 time_flops = flops / matmul rate, time_bytes = bytes / copy bandwidth; the larger is the part's floor (no kernel
 schedule of these bytes and operations runs much faster). Measured over floor is the gap. Prints one table last.
@@ -24,9 +28,9 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from bench.train_throughput import bench_compiled, synthetic_data  # noqa: E402
+from bench.train_throughput import VARIANT, bench_compiled, synthetic_data  # noqa: E402
 from vgfm_mjx.agents.vgfm import VGFM, VGFMConfig  # noqa: E402
-from vgfm_mjx.training import DeviceData, init_members, make_train_chunk, sample_batch  # noqa: E402
+from vgfm_mjx.training import DeviceData, gpu_chunk_compiler_options, init_members, make_train_chunk, sample_batch  # noqa: E402
 
 
 def _median_time(fn, *args, repeats: int = 5) -> float:
@@ -59,7 +63,8 @@ def _cost(compiled) -> tuple[float, float]:
     return float(cost.get('flops', 0.0)), float(cost.get('bytes accessed', 0.0))
 
 
-def parts(agent: VGFM, seeds: int, offline, chunk: int) -> list[dict]:
+def parts(agent: VGFM, seeds: int, offline, chunk: int, step_only: bool = False, compiler_options: dict | None = None,
+          hlo_path: str | None = None) -> list[dict]:
     data = DeviceData.from_offline(offline)
     members = [dict(member=i, seed=i, alpha=500.0, task=1) for i in range(seeds)]
     states = init_members(agent, members, (1,))
@@ -73,10 +78,17 @@ def parts(agent: VGFM, seeds: int, offline, chunk: int) -> list[dict]:
         return jax.vmap(agent.apply_gradients)(states, *grads)
 
     rows = []
-    one_step = make_train_chunk(agent).lower(states, data, 1).compile()  # a one-step scan: XLA drops the loop
+    # a one-step scan: XLA drops the loop
+    one_step = make_train_chunk(agent, compiler_options=compiler_options).lower(states, data, 1).compile()
     flops, nbytes = _cost(one_step)
-    t = bench_compiled(agent, offline, seeds, chunk, repeats=3)['chunk_s'] / chunk  # the scanned loop, as timed there
-    rows.append({'part': 'step', 'seeds': seeds, 'flops': flops, 'bytes': nbytes, 'measured_s': t})
+    if hlo_path:
+        with open(hlo_path, 'w') as f:
+            f.write(one_step.as_text())
+    timed = bench_compiled(agent, offline, seeds, chunk, repeats=3, compiler_options=compiler_options)  # as timed there
+    rows.append({'part': 'step', 'seeds': seeds, 'flops': flops, 'bytes': nbytes, 'measured_s': timed['chunk_s'] / chunk,
+                 'compiler_options': compiler_options or {}, 'actor_param_abs_sum': timed['actor_param_abs_sum']})
+    if step_only:
+        return rows
 
     grads_fn = jax.jit(gradients).lower(states, batches, keys).compile()
     flops, nbytes = _cost(grads_fn)
@@ -99,8 +111,15 @@ def main() -> int:
     p.add_argument('--chunk', type=int, default=500, help='steps of the timed scan chunk')
     p.add_argument('--copy-mib', type=int, default=2048, help='size of the bandwidth probe')
     p.add_argument('--matmul-n', type=int, default=8192, help='size of the matrix-product probe')
+    p.add_argument('--parts', default='all', choices=['all', 'step'], help='step: only the whole step (faster)')
+    p.add_argument('--train-defaults', action='store_true',
+                   help="compile with train.py's XLA options (training.gpu_chunk_compiler_options)")
+    p.add_argument('--hlo-dir', help="write each counted step's optimized HLO text here")
     p.add_argument('--json', help='append the rows here (JSON lines)')
     args = p.parse_args()
+    options = gpu_chunk_compiler_options() if args.train_defaults else None
+    if args.hlo_dir:
+        os.makedirs(args.hlo_dir, exist_ok=True)
 
     agent = VGFM(VGFMConfig(hidden_dims=tuple(args.hidden), compute_dtype=args.compute_dtype), obs_dim=28, action_dim=5)
     offline = synthetic_data(args.dataset_size, 28, 5)
@@ -111,7 +130,8 @@ def main() -> int:
     print(json.dumps(ceil), flush=True)
     rows = []
     for s in args.seeds:
-        for r in parts(agent, s, offline, args.chunk):
+        hlo = os.path.join(args.hlo_dir, f'step_{args.compute_dtype}_{s}.txt') if args.hlo_dir else None
+        for r in parts(agent, s, offline, args.chunk, args.parts == 'step', options, hlo):
             r.update(compute_dtype=args.compute_dtype, time_flops_s=r['flops'] / ceil['matmul_flop_per_s'],
                      time_bytes_s=r['bytes'] / ceil['copy_bytes_per_s'])
             r['floor_s'] = max(r['time_flops_s'], r['time_bytes_s'])
@@ -120,7 +140,7 @@ def main() -> int:
     if args.json:
         with open(args.json, 'a') as f:
             for r in rows:
-                f.write(json.dumps({'device': device.device_kind, 'jax': jax.__version__,
+                f.write(json.dumps({'device': device.device_kind, 'jax': jax.__version__, 'variant': VARIANT,
                                     'xla_flags': os.environ.get('XLA_FLAGS', ''), **ceil, **r}) + '\n')
     print(f"\ncopy {ceil['copy_bytes_per_s'] / 1e12:.2f} TB/s, {args.compute_dtype} matmul "
           f"{ceil['matmul_flop_per_s'] / 1e12:.0f} TFLOP/s ({device.device_kind})")

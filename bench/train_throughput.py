@@ -64,6 +64,9 @@ def bench_compiled(agent, data, seeds: int, chunk: int, repeats: int, profile_di
     # picks other kernels): compare this across variants of one dtype.
     checksum = float(sum(np.abs(np.asarray(x, np.float64)).sum() for x in jax.tree.leaves(jax.device_get(states.actor_params))))
     if profile_dir:
+        os.makedirs(profile_dir, exist_ok=True)
+        with open(os.path.join(profile_dir, 'hlo.txt'), 'w') as f:  # for bench/trace_summary.py --hlo
+            f.write(compiled.as_text())
         with jax.profiler.trace(profile_dir, create_perfetto_trace=True):
             for _ in range(2):
                 states, m = compiled(states, device_data)

@@ -154,7 +154,8 @@ def make_train_chunk(agent: VGFM, unroll: int = 1, compiler_options: dict | None
 
     def member_step(data, state):
         key, k_batch, k_update = jax.random.split(state.key, 3)
-        batch = sample_batch(data, k_batch, state.task, batch_size)
+        with jax.named_scope('batch'):
+            batch = sample_batch(data, k_batch, state.task, batch_size)
         return agent.update(state.replace(key=key), batch, k_update)
 
     def chunk(states, data, num_steps):

@@ -262,9 +262,10 @@ class VGFM:
     def td_target(self, state: TrainState, batch: Batch, key):
         """r + gamma * mask * min_i Q_target_i(s', pi(s')), pi(s') sampled with target_flow_steps Euler steps."""
         cfg = self.config
-        next_actions = self.sample_actions(state.actor_params, batch.next_observations, key, cfg.target_flow_steps)
-        next_q = self.q_values(state.target_critic_params, batch.next_observations, next_actions).min(axis=0)
-        return jax.lax.stop_gradient(batch.rewards + cfg.discount * batch.masks * next_q)
+        with jax.named_scope('td_target'):  # scopes name the compiled kernels' sources (bench/trace_summary.py --hlo)
+            next_actions = self.sample_actions(state.actor_params, batch.next_observations, key, cfg.target_flow_steps)
+            next_q = self.q_values(state.target_critic_params, batch.next_observations, next_actions).min(axis=0)
+            return jax.lax.stop_gradient(batch.rewards + cfg.discount * batch.masks * next_q)
 
     @staticmethod
     def _critic_loss_from(q, target_q):
@@ -272,8 +273,10 @@ class VGFM:
         return loss, {'critic/loss': loss, 'critic/q_mean': q.mean(), 'critic/target_q_mean': target_q.mean()}
 
     def critic_loss(self, critic_params, state: TrainState, batch: Batch, key):
-        q = self.q_values(critic_params, batch.observations, batch.actions)
-        return self._critic_loss_from(q, self.td_target(state, batch, key))
+        target_q = self.td_target(state, batch, key)
+        with jax.named_scope('critic_loss'):
+            q = self.q_values(critic_params, batch.observations, batch.actions)
+            return self._critic_loss_from(q, target_q)
 
     def _actor_prediction(self, actor_params, batch: Batch, key):
         """a_hat at one random flow time, the FM loss, and the actions that L_Q feeds to the critic."""
@@ -304,9 +307,11 @@ class VGFM:
         return loss, {'actor/loss': loss, 'actor/fm_loss': fm_loss, 'actor/q_loss': q_loss, 'actor/q': q.mean()}
 
     def actor_loss(self, actor_params, state: TrainState, batch: Batch, key):
-        q_actions, fm_loss = self._actor_prediction(actor_params, batch, key)
-        qs = self.q_values(state.critic_params, batch.observations, q_actions)  # critic is not updated here
-        return self._actor_loss_from(qs, fm_loss, state.alpha)
+        with jax.named_scope('actor_fm'):
+            q_actions, fm_loss = self._actor_prediction(actor_params, batch, key)
+        with jax.named_scope('actor_q'):
+            qs = self.q_values(state.critic_params, batch.observations, q_actions)  # critic is not updated here
+            return self._actor_loss_from(qs, fm_loss, state.alpha)
 
     def fused_losses(self, params, state: TrainState, batch: Batch, key):
         """critic_loss + actor_loss with one online-critic pass over [(s, a); (s, a_hat)]; the gradient with
@@ -341,11 +346,13 @@ class VGFM:
 
     def apply_gradients(self, state: TrainState, actor_grads, critic_grads) -> TrainState:
         """Adam on actor and critic, then the Polyak update of the target critic."""
-        critic_updates, critic_opt_state = self.critic_tx.update(critic_grads, state.critic_opt_state)
-        critic_params = optax.apply_updates(state.critic_params, critic_updates)
-        actor_updates, actor_opt_state = self.actor_tx.update(actor_grads, state.actor_opt_state)
-        actor_params = optax.apply_updates(state.actor_params, actor_updates)
-        target = optax.incremental_update(critic_params, state.target_critic_params, self.config.tau)
+        with jax.named_scope('adam'):
+            critic_updates, critic_opt_state = self.critic_tx.update(critic_grads, state.critic_opt_state)
+            critic_params = optax.apply_updates(state.critic_params, critic_updates)
+            actor_updates, actor_opt_state = self.actor_tx.update(actor_grads, state.actor_opt_state)
+            actor_params = optax.apply_updates(state.actor_params, actor_updates)
+        with jax.named_scope('polyak'):
+            target = optax.incremental_update(critic_params, state.target_critic_params, self.config.tau)
 
         return state.replace(
             step=state.step + 1,

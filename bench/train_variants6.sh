@@ -1,0 +1,45 @@
+#!/usr/bin/env bash
+# Sixth round: XLA fusion options that could cut the bytes the float32 step moves (it is bound by them: "What bounds
+# the float32 target" in docs/benchmarks.md). Each variant runs bench/step_floor.py --parts step in its own process:
+# XLA's byte count of the compiled step, its measured time in the scanned loop, the actor checksum, and the step's
+# optimized HLO, summarised as bytes per source scope (bench/trace_summary.py --hlo). All but `default` compile
+# with train.py's own options (CONCURRENT on a GPU); `train-default` is their baseline. One device call, nothing
+# carried. VARIANTS picks a subset, SEEDS the seed counts; PROFILE_SEEDS=N also traces train-default at N seeds and
+# splits its device time by scope. EXTRA: more step_floor.py flags (a quick local try: "--hidden 64 --dataset-size 5000").
+set -u
+export PYTHONUNBUFFERED=1
+J=$OUT/step_floor6.jsonl
+nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee $OUT/gpu.txt
+declare -A XF=([default]="" [train-default]=""
+               [cublaslt]="--xla_gpu_enable_cublaslt=true"
+               [cublaslt-only]="--xla_gpu_enable_cublaslt=true --xla_gpu_enable_triton_gemm=false"
+               [triton-norm]="--xla_gpu_experimental_enable_triton_softmax_priority_fusion=true"
+               [generic-gemm]="--xla_gpu_unsupported_enable_generic_triton_emitter_for_gemms=true"
+               [block-level]="--xla_gpu_experimental_enable_fusion_block_level_rewriter=true")
+for v in ${VARIANTS:-default train-default cublaslt cublaslt-only triton-norm generic-gemm block-level}; do
+  opt=--train-defaults; [ $v = default ] && opt=
+  echo "== $v: XLA_FLAGS='${XF[$v]}' $opt"
+  XLA_FLAGS="${XF[$v]}" BENCH_VARIANT=$v timeout ${VARIANT_S:-170} python bench/step_floor.py --parts step $opt \
+    --seeds ${SEEDS:-8 40} --chunk 300 --copy-mib 1024 ${EXTRA:-} --json $J --hlo-dir /tmp/hlo6/$v 2>&1 | grep -v Warn | tail -3
+  for f in /tmp/hlo6/$v/*.txt; do [ -f "$f" ] && echo "$f" && python bench/trace_summary.py --hlo $f | head -9; done
+done | tee $OUT/variants6.txt
+if [ -n "${PROFILE_SEEDS:-}" ]; then
+  BENCH_VARIANT=train-default python bench/train_throughput.py --json /tmp/profile6.jsonl --repeats 1 --chunk 200 \
+    --seeds $PROFILE_SEEDS --reference-steps 0 --train-defaults --profile /tmp/trace6 2>&1 | grep -v Warn | tail -2
+  python bench/trace_summary.py /tmp/trace6 --top 30 --hlo /tmp/trace6/hlo.txt > $OUT/trace6_$PROFILE_SEEDS.txt
+  tail -12 $OUT/trace6_$PROFILE_SEEDS.txt
+fi
+tar czf $OUT/hlo6.tgz -C /tmp hlo6 2>/dev/null
+python - $J <<'EOF'
+import json, sys
+rows = [json.loads(l) for l in open(sys.argv[1])]
+base = {r['seeds']: r for r in rows if r['variant'] == 'train-default'}
+print(f"{rows[0]['device'] if rows else ''}: copy {rows[0]['copy_bytes_per_s'] / 1e12:.2f} TB/s" if rows else 'no rows')
+print(f'{"variant":<15}{"seeds":>6}{"GB":>8}{"ms":>8}{"seed-steps/s":>14}{"vs train-default":>18}{"checksum rel":>14}')
+for r in rows:
+    b = base.get(r['seeds'])
+    ratio = f"{b['measured_s'] / r['measured_s']:.3f}x" if b else '-'
+    rel = f"{r['actor_param_abs_sum'] / b['actor_param_abs_sum'] - 1:+.1e}" if b else '-'
+    print(f"{r['variant']:<15}{r['seeds']:>6}{r['bytes'] / 1e9:>8.2f}{r['measured_s'] * 1e3:>8.3f}"
+          f"{r['seeds'] / r['measured_s']:>14,.0f}{ratio:>18}{rel:>14}")
+EOF
