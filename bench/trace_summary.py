@@ -141,13 +141,18 @@ def main() -> None:
     if kernels is not None:
         print('device time per scope (events matched to the HLO by name or args):')
         print('  args of the longest event:', json.dumps(max(device_events, key=lambda e: e.get('dur', 0)).get('args', {}))[:300])
-        per_scope = collections.Counter()
+        # cuBLAS kernels carry their library's names, and kernels inside a CUDA graph name the graph: those stay
+        # unmatched. Effective bandwidth = the matched kernels' HLO-estimated bytes over their device time.
+        per_scope, scope_bytes = collections.Counter(), collections.Counter()
         by_kernel_name = {_sanitized(n): k for n, k in kernels.items()}
         for e in device_events:
             k = _kernel_for(e, kernels, by_kernel_name)
-            per_scope[k['scope'] if k else 'unmatched'] += e.get('dur', 0.0)
+            scope = k['scope'] if k else 'unmatched'
+            per_scope[scope] += e.get('dur', 0.0)
+            scope_bytes[scope] += k['bytes'] if k else 0
         for s, d in per_scope.most_common():
-            print(f'  {s:<12} {100 * d / total:6.2f}%  {d / 1e3:9.2f} ms')
+            rate = f'{scope_bytes[s] / (d * 1e-6) / 1e12:6.2f} TB/s' if s != 'unmatched' and d else ''
+            print(f'  {s:<12} {100 * d / total:6.2f}%  {d / 1e3:9.2f} ms  {rate}')
 
 
 if __name__ == '__main__':

@@ -13,10 +13,10 @@ nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | 
 declare -A XF=([default]="" [train-default]=""
                [cublaslt]="--xla_gpu_enable_cublaslt=true"
                [cublaslt-only]="--xla_gpu_enable_cublaslt=true --xla_gpu_enable_triton_gemm=false"
-               [triton-norm]="--xla_gpu_experimental_enable_triton_softmax_priority_fusion=true"
-               [generic-gemm]="--xla_gpu_unsupported_enable_generic_triton_emitter_for_gemms=true"
                [block-level]="--xla_gpu_experimental_enable_fusion_block_level_rewriter=true")
-for v in ${VARIANTS:-default train-default cublaslt cublaslt-only triton-norm generic-gemm block-level}; do
+# Rejected as unknown by the device image's XLA (jax 0.11.2), session 53: xla_gpu_experimental_enable_triton_softmax_
+# priority_fusion, xla_gpu_unsupported_enable_generic_triton_emitter_for_gemms (names from jaxlib 0.10.2's strings).
+for v in ${VARIANTS:-default train-default cublaslt cublaslt-only block-level}; do
   opt=--train-defaults; [ $v = default ] && opt=
   echo "== $v: XLA_FLAGS='${XF[$v]}' $opt"
   XLA_FLAGS="${XF[$v]}" BENCH_VARIANT=$v timeout ${VARIANT_S:-170} python bench/step_floor.py --parts step $opt \
@@ -27,6 +27,7 @@ if [ -n "${PROFILE_SEEDS:-}" ]; then
   BENCH_VARIANT=train-default python bench/train_throughput.py --json /tmp/profile6.jsonl --repeats 1 --chunk 200 \
     --seeds $PROFILE_SEEDS --reference-steps 0 --train-defaults --profile /tmp/trace6 2>&1 | grep -v Warn | tail -2
   python bench/trace_summary.py /tmp/trace6 --top 30 --hlo /tmp/trace6/hlo.txt > $OUT/trace6_$PROFILE_SEEDS.txt
+  gzip -c /tmp/trace6/hlo.txt > $OUT/trace6_hlo.txt.gz  # the traced program's own names (the one-step HLO's differ)
   tail -12 $OUT/trace6_$PROFILE_SEEDS.txt
 fi
 tar czf $OUT/hlo6.tgz -C /tmp hlo6 2>/dev/null

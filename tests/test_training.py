@@ -150,6 +150,24 @@ def test_train_chunk_accepts_the_gpu_scheduling_option():
         make_train_chunk(agent, compiler_options={SCHEDULING_FLAG: 'CONCURENT'})(states, data, 5)
 
 
+def test_compiled_step_names_its_sources_and_the_byte_estimate_follows_xla():
+    # bench/trace_summary.py splits a profile's time and bytes by the update's named scopes; they must survive
+    # into the optimized HLO, and its byte estimate must stay near XLA's own count (its documented caveat).
+    from bench.trace_summary import SCOPES, hlo_kernels
+
+    agent = build_agent(SMALL, 6, 2)
+    data = DeviceData.from_offline(_data())
+    states = init_members(agent, [dict(member=i, seed=i, alpha=1.0, task=1) for i in range(2)], (1, 2))
+    compiled = make_train_chunk(agent).lower(states, data, 1).compile()
+    kernels = hlo_kernels(compiled.as_text())
+    per_scope = {s: sum(k['bytes'] for k in kernels.values() if k['scope'] == s) for s in SCOPES + ('other',)}
+    assert all(per_scope[s] > 0 for s in SCOPES), per_scope
+    assert per_scope['other'] < 0.2 * sum(per_scope.values()), per_scope
+    cost = compiled.cost_analysis()
+    xla_bytes = (cost[0] if isinstance(cost, (list, tuple)) else cost)['bytes accessed']
+    assert 0.9 < sum(per_scope.values()) / xla_bytes < 1.1  # equal to 0.1% on this CPU; 11% above on an H200
+
+
 class _FakeBackend:
     """Stands in for an evaluation backend: results are a function of the policy's actions on fixed inputs and
     of the episode seeds, so they tell which parameters were evaluated; each call takes a little while."""
