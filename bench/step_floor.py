@@ -46,9 +46,13 @@ def _median_time(fn, *args, repeats: int = 5) -> float:
 def ceilings(copy_mib: int, matmul_n: int, dtype) -> dict:
     """Copy bandwidth (bytes read + written per second) and the matrix-product rate (flop/s) at `dtype`."""
     n = copy_mib * 2**20 // 4
-    x = jax.random.normal(jax.random.PRNGKey(0), (n,), jnp.float32)
-    copy = jax.jit(lambda v: v * 1.0001)  # one read, one write; not an identity XLA could elide
-    bandwidth = 2 * 4 * n / _median_time(copy, x)
+    x = jax.random.normal(jax.random.PRNGKey(0), (n // 1024, 1024), jnp.float32)
+    # `passes` dependent elementwise passes in one program (one read, one write each; not an identity XLA could
+    # elide), so launch and dispatch costs are spread over them. Session 53's single pass per call read 2.19 and
+    # 1.76 TB/s on an H200 where the step's own Adam+Polyak kernel moved 4.1 TB/s (docs/benchmarks.md).
+    passes = 20
+    copy = jax.jit(lambda v: jax.lax.fori_loop(0, passes, lambda i, u: u * 1.0001 + 1e-7, v))
+    bandwidth = passes * 2 * 4 * x.size / _median_time(copy, x)
     a = jax.random.normal(jax.random.PRNGKey(1), (matmul_n, matmul_n), jnp.float32).astype(dtype)
     b = jax.random.normal(jax.random.PRNGKey(2), (matmul_n, matmul_n), jnp.float32).astype(dtype)
     matmul = jax.jit(lambda p, q: p @ q)

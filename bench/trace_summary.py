@@ -7,7 +7,8 @@ in VGFM: td_target, critic_loss, actor_fm, actor_q, adam, polyak, batch) and XLA
 
 Bytes per scope are an estimate from the HLO's shapes: each kernel-level instruction (fusion, custom call, copy,
 ...) counts its output and its operands once; an operand larger than 32 MiB (the dataset a batch is gathered from)
-counts as its output's size. XLA's own cost analysis weighs operands by use and can differ.
+counts as its output's size, and a library call's scratch workspace is left out. XLA's own cost analysis weighs
+operands by use, and on a GPU it leaves out the GEMMs handed to cuBLAS (docs/benchmarks.md, session 53).
 """
 
 from __future__ import annotations
@@ -60,6 +61,8 @@ def hlo_kernels(text: str) -> dict[str, dict]:
         if not m:
             continue
         name, type_text, opcode, rest = m.groups()
+        if opcode == 'custom-call':  # a library call's scratch workspace (last tuple element, s8/u8) is not traffic
+            type_text = re.sub(r',\s*[su]8\[\d*\](\{[^}]*\})?\)\s*$', ')', type_text)
         out = _shape_bytes(type_text)
         shapes[name] = out
         if computation in called or opcode in _FREE:

@@ -165,7 +165,7 @@ def test_compiled_step_names_its_sources_and_the_byte_estimate_follows_xla():
     assert per_scope['other'] < 0.2 * sum(per_scope.values()), per_scope
     cost = compiled.cost_analysis()
     xla_bytes = (cost[0] if isinstance(cost, (list, tuple)) else cost)['bytes accessed']
-    assert 0.9 < sum(per_scope.values()) / xla_bytes < 1.1  # equal to 0.1% on this CPU; 11% above on an H200
+    assert 0.9 < sum(per_scope.values()) / xla_bytes < 1.1  # equal to 0.1% on this CPU
 
 
 class _FakeBackend:

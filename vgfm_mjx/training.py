@@ -137,9 +137,10 @@ def gpu_chunk_compiler_options() -> dict:
     XLA's default (LHS) makes each command of a CUDA graph wait for the one before, so the update's independent
     chains (the TD target's actor calls, the critic's forward, the actor loss) run one after another. CONCURRENT
     lets the graph follow the data dependencies: on an H100, 1.17x at 1 seed, 1.07x at 8, 1.03x at 40 (float32)
-    and 1.11x at 8 seeds in bfloat16, with parameters equal to rounding (docs/benchmarks.md, session 52). Only the
-    training chunk gets it: evaluation (MuJoCo Warp's FFI calls among others) keeps XLA's default. A mode the user
-    sets in XLA_FLAGS wins; nothing is set on other backends."""
+    and 1.11x at 8 seeds in bfloat16, with parameters equal to rounding (docs/benchmarks.md, session 52); this route
+    on an H200: 1.14x at 8 seeds, 1.01x at 40 (session 53). Only the training chunk gets it: evaluation (MuJoCo
+    Warp's FFI calls among others) keeps XLA's default. A mode the user sets in XLA_FLAGS wins; nothing is set on
+    other backends."""
     if jax.default_backend() != 'gpu' or SCHEDULING_FLAG in os.environ.get('XLA_FLAGS', ''):
         return {}
     return {SCHEDULING_FLAG: 'CONCURRENT'}
