@@ -39,6 +39,13 @@ def test_train_smoke_writes_logs_checkpoints_and_summary(smoke_run):
     with open(os.path.join(run_dir, 'train_results.json')) as f:
         summary = json.load(f)
     assert summary['groups'][0]['seeds'] == 2 and summary['eval_steps'] == [150, 300]
+    # six chunks of 50 steps: the first compiles, the other five give the throughput of the 2 members
+    timing = summary['timing']
+    assert timing['members'] == 2 and timing['timed_steps'] == 250
+    assert timing['seed_steps_per_s'] == pytest.approx(2 * 250 / timing['train_chunks_s'])
+    parts = ('train_chunks_s', 'compile_chunks_s', 'eval_setup_s', 'eval_wait_s', 'checkpoint_s')
+    assert timing['wall_s'] >= sum(timing[k] for k in parts)
+    assert timing['eval_wait_s'] > 0 and 'seed-steps/s' in proc.stdout
 
 
 def test_eval_sweep_over_flow_steps(smoke_run):

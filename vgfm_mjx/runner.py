@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import sys
+import time
 from concurrent.futures import ThreadPoolExecutor
 
 import jax
@@ -121,6 +122,7 @@ def train(cfg: RunConfig, run_dir: str, resume: bool = False, data=None, progres
     bar = tqdm(total=cfg.steps, initial=step, unit='step', dynamic_ncols=True, disable=not progress, file=sys.stderr)
     executor = ThreadPoolExecutor(1, thread_name_prefix='vgfm-eval') if overlap else None
     pending = None  # (step, future) of the evaluation running beside training
+    timing = _Timing(len(members))
 
     def run_eval(at_step, actor_params):
         seeds = episode_seeds(member_seeds, cfg.eval_episodes, eval_round=at_step)
@@ -144,21 +146,25 @@ def train(cfg: RunConfig, run_dir: str, resume: bool = False, data=None, progres
         if pending is not None:
             at_step, future = pending
             pending = None
-            log_eval(at_step, future.result())
+            with timing.add('eval_wait_s'):
+                res = future.result()
+            log_eval(at_step, res)
 
     try:
         if cfg.eval_episodes > 0:
             bar.set_description('building eval envs')
             # no episode bar beside the step bar while both run
-            backend = make_backend(cfg.eval_backend, env_ids, cfg.eval_episodes, cfg.eval_workers,
-                                   cfg.eval_max_envs, progress and not overlap, cfg.eval_mjx_impl)
+            with timing.add('eval_setup_s'):
+                backend = make_backend(cfg.eval_backend, env_ids, cfg.eval_episodes, cfg.eval_workers,
+                                       cfg.eval_max_envs, progress and not overlap, cfg.eval_mjx_impl)
             bar.set_description('')
             if resume_step is not None and resume_step not in successes:
                 bar.set_description(f'evaluating {resume_step}')  # stopped while this checkpoint was evaluated
                 log_eval(resume_step, run_eval(resume_step, states.actor_params))
         for n, do_eval in chunk_plan(step, cfg.steps, cfg.log_interval, cfg.eval_interval):
-            states, metrics = chunk(states, device_data, n)
-            metrics = jax.device_get(metrics)
+            with timing.chunk(n):
+                states, metrics = chunk(states, device_data, n)
+                metrics = jax.device_get(metrics)  # the chunk's one host sync
             step += n
             bad = [m['member'] for i, m in enumerate(members) if not all(np.isfinite(v[i]) for v in metrics.values())]
             if bad:
@@ -175,7 +181,8 @@ def train(cfg: RunConfig, run_dir: str, resume: bool = False, data=None, progres
                 continue
             bar.set_description('waiting for the last evaluation' if pending and not pending[1].done() else '')
             finish_pending()  # before this checkpoint: a resumed run re-evaluates only the checkpoint it resumes from
-            ckpt.save(step, states, meta)
+            with timing.add('checkpoint_s'):
+                ckpt.save(step, states, meta)
             if cfg.eval_episodes == 0:
                 continue
             if overlap:
@@ -185,7 +192,9 @@ def train(cfg: RunConfig, run_dir: str, resume: bool = False, data=None, progres
                 bar.set_description(f'evaluating {step} beside training')
             else:
                 bar.set_description('evaluating')
-                log_eval(step, run_eval(step, states.actor_params))
+                with timing.add('eval_wait_s'):
+                    res = run_eval(step, states.actor_params)
+                log_eval(step, res)
                 bar.set_description('')
                 bar.set_postfix(_postfix(metrics, successes), refresh=True)
         bar.set_description('evaluating' if pending else '')
@@ -203,9 +212,56 @@ def train(cfg: RunConfig, run_dir: str, resume: bool = False, data=None, progres
         if backend is not None:
             backend.close()
         ckpt.close()
-    summary = summarize(members, successes)
+    summary = dict(summarize(members, successes), timing=timing.summary())
     save_json_atomic(os.path.join(run_dir, RESULTS_FILE), summary)
     return summary
+
+
+class _Timing:
+    """Wall-clock split of this process's run from the start of train(): training chunks (the first chunk of each
+    length also compiles it, so it is kept apart from the throughput), building the evaluation backend, waits for
+    evaluations, checkpoint saves; the rest (dataset loading, initialisation) is in wall_s only."""
+
+    def __init__(self, num_members: int):
+        self.num_members = num_members
+        self.t0 = time.perf_counter()
+        self.seen_lengths: set[int] = set()
+        self.totals = {'compile_chunks_s': 0.0, 'train_chunks_s': 0.0, 'eval_setup_s': 0.0, 'eval_wait_s': 0.0,
+                       'checkpoint_s': 0.0}
+        self.timed_steps = 0
+
+    def add(self, key: str):
+        return _Stopwatch(lambda dt: self.totals.__setitem__(key, self.totals[key] + dt))
+
+    def chunk(self, n: int):
+        first = n not in self.seen_lengths
+        self.seen_lengths.add(n)
+
+        def done(dt):
+            if first:  # jax.jit compiles a chunk length on its first call
+                self.totals['compile_chunks_s'] += dt
+            else:
+                self.totals['train_chunks_s'] += dt
+                self.timed_steps += n
+        return _Stopwatch(done)
+
+    def summary(self) -> dict:
+        train_s = self.totals['train_chunks_s']
+        rate = self.num_members * self.timed_steps / train_s if train_s > 0 else None
+        return {'device': jax.devices()[0].device_kind, 'members': self.num_members, 'wall_s': time.perf_counter() - self.t0,
+                **self.totals, 'timed_steps': self.timed_steps, 'seed_steps_per_s': rate}
+
+
+class _Stopwatch:
+    def __init__(self, done):
+        self.done = done
+
+    def __enter__(self):
+        self.t = time.perf_counter()
+
+    def __exit__(self, *exc):
+        self.done(time.perf_counter() - self.t)
+        return False
 
 
 def _row(step, member, values) -> dict:
@@ -255,11 +311,20 @@ def summarize(members: list[dict], successes: dict[int, np.ndarray]) -> dict:
     return {'members': rows, 'groups': group_rows, 'eval_steps': sorted(successes)}
 
 
+def format_timing(timing: dict) -> str:
+    rate = f"{timing['seed_steps_per_s']:,.0f} seed-steps/s" if timing.get('seed_steps_per_s') else 'no chunk timed'
+    return (f"training: {rate} ({timing['members']} members, {timing['device']}); {timing['wall_s']:.0f} s in all: "
+            f"chunks {timing['train_chunks_s']:.0f} s, first chunks (compilation) {timing['compile_chunks_s']:.0f} s, "
+            f"building the evaluation backend {timing['eval_setup_s']:.0f} s, waiting for evaluations "
+            f"{timing['eval_wait_s']:.0f} s, checkpoints {timing['checkpoint_s']:.0f} s")
+
+
 def format_summary(summary: dict) -> str:
+    timing = [format_timing(summary['timing'])] if summary.get('timing') else []
     if not summary['groups']:
-        return 'no evaluations were run'
+        return '\n'.join(['no evaluations were run'] + timing)
     steps = summary['eval_steps'][-3:]
     lines = [f'OGBench score = mean success over evaluations at steps {steps}', f"{'task':>4} {'alpha':>8} {'seeds':>5}  score (mean ± std over seeds)"]
     for g in summary['groups']:
         lines.append(f"{g['task']:>4} {g['alpha']:>8g} {g['seeds']:>5}  {100 * g['score_mean']:5.1f} ± {100 * g['score_std']:4.1f}")
-    return '\n'.join(lines)
+    return '\n'.join(lines + timing)
