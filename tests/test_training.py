@@ -213,11 +213,15 @@ def test_evaluation_beside_training_gives_the_results_of_evaluation_in_turn(tmp_
     data = _data(tasks=(1,))
     backends = []
     monkeypatch.setattr(runner, 'make_backend', lambda *a, **k: backends.append(_FakeBackend(6)) or backends[-1])
-    runs = {}
+    runs, timing = {}, {}
     for overlap in ('off', 'on'):
         runs[overlap] = str(tmp_path / overlap)
-        train(_eval_cfg(40), runs[overlap], data=data, progress=False, eval_overlap=overlap)
+        timing[overlap] = train(_eval_cfg(40), runs[overlap], data=data, progress=False, eval_overlap=overlap)['timing']
     assert [b.calls for b in backends] == [['MainThread'] * 2, ['vgfm-eval_0'] * 2]
+    # the fake evaluation sleeps 0.2 s a call: in turn it is all waited for; beside training it is timed in its
+    # thread, and the waits for it cannot exceed it
+    assert timing['off']['eval_wait_s'] >= 0.4 and timing['off']['eval_beside_s'] == 0
+    assert timing['on']['eval_beside_s'] >= 0.4 and timing['on']['eval_wait_s'] <= timing['on']['eval_beside_s']
     rows = {k: _eval_rows(v) for k, v in runs.items()}
     assert [r[0] for r in rows['on']] == [20, 20, 40, 40]
     assert rows['on'] == rows['off']

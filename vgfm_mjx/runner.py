@@ -147,7 +147,8 @@ def train(cfg: RunConfig, run_dir: str, resume: bool = False, data=None, progres
             at_step, future = pending
             pending = None
             with timing.add('eval_wait_s'):
-                res = future.result()
+                res, seconds = future.result()
+            timing.totals['eval_beside_s'] += seconds
             log_eval(at_step, res)
 
     try:
@@ -188,7 +189,7 @@ def train(cfg: RunConfig, run_dir: str, resume: bool = False, data=None, progres
             if overlap:
                 # a copy: on an accelerator the next chunk donates (and so frees) the state's buffers
                 params = jax.tree_util.tree_map(jnp.copy, states.actor_params)
-                pending = (step, executor.submit(run_eval, step, params))
+                pending = (step, executor.submit(_timed, run_eval, step, params))
                 bar.set_description(f'evaluating {step} beside training')
             else:
                 bar.set_description('evaluating')
@@ -226,8 +227,9 @@ class _Timing:
         self.num_members = num_members
         self.t0 = time.perf_counter()
         self.seen_lengths: set[int] = set()
+        # eval_beside_s: the evaluations' own time in the thread beside training (the overlap saved that less the waits)
         self.totals = {'compile_chunks_s': 0.0, 'train_chunks_s': 0.0, 'eval_setup_s': 0.0, 'eval_wait_s': 0.0,
-                       'checkpoint_s': 0.0}
+                       'eval_beside_s': 0.0, 'checkpoint_s': 0.0}
         self.timed_steps = 0
 
     def add(self, key: str):
@@ -250,6 +252,11 @@ class _Timing:
         rate = self.num_members * self.timed_steps / train_s if train_s > 0 else None
         return {'device': jax.devices()[0].device_kind, 'members': self.num_members, 'wall_s': time.perf_counter() - self.t0,
                 **self.totals, 'timed_steps': self.timed_steps, 'seed_steps_per_s': rate}
+
+
+def _timed(fn, *args):
+    t = time.perf_counter()
+    return fn(*args), time.perf_counter() - t
 
 
 class _Stopwatch:
@@ -316,7 +323,9 @@ def format_timing(timing: dict) -> str:
     return (f"training: {rate} ({timing['members']} members, {timing['device']}); {timing['wall_s']:.0f} s in all: "
             f"chunks {timing['train_chunks_s']:.0f} s, first chunks (compilation) {timing['compile_chunks_s']:.0f} s, "
             f"building the evaluation backend {timing['eval_setup_s']:.0f} s, waiting for evaluations "
-            f"{timing['eval_wait_s']:.0f} s, checkpoints {timing['checkpoint_s']:.0f} s")
+            f"{timing['eval_wait_s']:.0f} s" + (f" (of {timing['eval_beside_s']:.0f} s they ran beside training)"
+                                                 if timing['eval_beside_s'] else '') +
+            f", checkpoints {timing['checkpoint_s']:.0f} s")
 
 
 def format_summary(summary: dict) -> str:
