@@ -75,6 +75,14 @@ for r in logs.read_rows(os.path.join(run, logs.EVAL_LOG)):
     evals[r['step']].append(r['success'])
 for step, s in sorted(evals.items()):
     print(f'step {step:>8}: mean success {sum(s) / len(s):.3f} over {len(s)} members:', ' '.join(f'{x:.2f}' for x in s))
+results = os.path.join(run, 'train_results.json')
+if os.path.exists(results):  # written when train.py ends: its throughput and where the wall time went
+    import json
+    from vgfm_mjx.runner import format_timing
+    with open(results) as f:
+        timing = json.load(f).get('timing')
+    if timing:
+        print(format_timing(timing))
 EOF
 tr '\r' '\n' < /tmp/runs/$name.log | grep -v -E "episode/s|^\s*$|warn" | tail -4
 [ -f /tmp/runs/$name.done ] && echo "DONE rc=$(cat /tmp/runs/$name.done)" || echo "RUNNING"
