@@ -5,7 +5,7 @@ measured time. Parts: the whole step (one vmapped gradient step, batch sampling 
 and the optimiser with the Polyak update alone. Paper sizes, cube-single shapes, as bench/train_throughput.py.
 
   python bench/step_floor.py --seeds 8 40 [--compute-dtype bfloat16] [--json FILE] [--parts step]
-                              [--train-defaults] [--hlo-dir DIR]
+                              [--train-defaults] [--hlo-dir DIR] [--pallas-layers [--pallas-tiles ROWS K WARPS]]
 
 --train-defaults compiles the timed chunk and the counted step with train.py's XLA options; --hlo-dir writes the
 counted step's optimized HLO (bytes per source scope: bench/trace_summary.py --hlo FILE).
@@ -119,13 +119,18 @@ def main() -> int:
     p.add_argument('--train-defaults', action='store_true',
                    help="compile with train.py's XLA options (training.gpu_chunk_compiler_options)")
     p.add_argument('--hlo-dir', help="write each counted step's optimized HLO text here")
+    p.add_argument('--pallas-layers', action='store_true', help='VGFMConfig.pallas_layers: hidden layers as Pallas kernels')
+    p.add_argument('--pallas-tiles', type=int, nargs=3, metavar=('ROWS', 'K', 'WARPS'), help='VGFMConfig.pallas_tiles')
     p.add_argument('--json', help='append the rows here (JSON lines)')
     args = p.parse_args()
     options = gpu_chunk_compiler_options() if args.train_defaults else None
     if args.hlo_dir:
         os.makedirs(args.hlo_dir, exist_ok=True)
 
-    agent = VGFM(VGFMConfig(hidden_dims=tuple(args.hidden), compute_dtype=args.compute_dtype), obs_dim=28, action_dim=5)
+    config = VGFMConfig(hidden_dims=tuple(args.hidden), compute_dtype=args.compute_dtype, pallas_layers=args.pallas_layers)
+    if args.pallas_tiles:
+        config = config.replace(pallas_tiles=tuple(args.pallas_tiles))
+    agent = VGFM(config, obs_dim=28, action_dim=5)
     offline = synthetic_data(args.dataset_size, 28, 5)
     device = jax.devices()[0]
     print(f'device: {device.device_kind} ({jax.default_backend()}), jax {jax.__version__}, '

@@ -71,8 +71,23 @@ def hlo_kernels(text: str) -> dict[str, dict]:
         operands = [shapes.get(o, 0) for o in re.findall(r'%([\w.\-]+)', operand_text)]
         nbytes = out + sum(min(b, out) if b > _BIG_OPERAND else b for b in operands)
         op_name = re.search(r'op_name="([^"]*)"', line)
-        kernels[name] = {'opcode': opcode, 'scope': scope_of(op_name.group(1) if op_name else ''), 'bytes': nbytes}
+        kernels[name] = {'opcode': opcode, 'scope': scope_of(op_name.group(1) if op_name else ''), 'bytes': nbytes,
+                         'kind': kernel_kind(name, opcode, line)}
     return kernels
+
+
+def kernel_kind(name: str, opcode: str, line: str) -> str:
+    """gemm (a cuBLAS call or a Triton GEMM fusion), reduction, elementwise, or the opcode."""
+    if opcode == 'custom-call':
+        target = re.search(r'custom_call_target="([^"]*)"', line)
+        return 'gemm' if target and re.search(r'cublas|gemm', target.group(1)) else 'custom-call'
+    if opcode != 'fusion':
+        return opcode
+    if name.startswith('gemm_fusion') or re.search(r'"kind":"__triton_[a-z_]*gemm', line) or '__cublas' in line:
+        return 'gemm'
+    if 'kind=kInput' in line:  # XLA's reduction (and transpose) emitters
+        return 'transpose' if 'transpose' in name else 'reduction'
+    return 'elementwise'
 
 
 def _sanitized(name: str) -> str:
@@ -91,14 +106,16 @@ def _kernel_for(event: dict, kernels: dict[str, dict], by_kernel_name: dict[str,
     return None
 
 
-def print_scope_bytes(kernels: dict[str, dict]) -> None:
+def print_scope_bytes(kernels: dict[str, dict], field: str = 'scope') -> None:
+    """Bytes per source scope (field='scope') or per kind of kernel (field='kind')."""
     per = collections.Counter()
     count = collections.Counter()
     for k in kernels.values():
-        per[k['scope']] += k['bytes']
-        count[k['scope']] += 1
+        per[k[field]] += k['bytes']
+        count[k[field]] += 1
     total = sum(per.values())
-    print(f'HLO estimate: {len(kernels)} kernel-level instructions, {total / 1e9:.3f} GB')
+    if field == 'scope':
+        print(f'HLO estimate: {len(kernels)} kernel-level instructions, {total / 1e9:.3f} GB')
     for s, b in per.most_common():
         print(f'  {s:<12} {100 * b / total:6.2f}%  {b / 1e9:8.3f} GB  {count[s]:5d} instructions')
 
@@ -114,6 +131,8 @@ def main() -> None:
         with open(args.hlo) as f:
             kernels = hlo_kernels(f.read())
         print_scope_bytes(kernels)
+        print('by kind of kernel:')
+        print_scope_bytes(kernels, 'kind')
     if not args.trace_dir:
         if not args.hlo:
             p.error('give a trace directory, --hlo, or both')

@@ -13,15 +13,28 @@ nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | 
 declare -A XF=([default]="" [train-default]=""
                [cublaslt]="--xla_gpu_enable_cublaslt=true"
                [cublaslt-only]="--xla_gpu_enable_cublaslt=true --xla_gpu_enable_triton_gemm=false"
-               [block-level]="--xla_gpu_experimental_enable_fusion_block_level_rewriter=true")
-# Rejected as unknown by the device image's XLA (jax 0.11.2), session 53: xla_gpu_experimental_enable_triton_softmax_
-# priority_fusion, xla_gpu_unsupported_enable_generic_triton_emitter_for_gemms (names from jaxlib 0.10.2's strings).
-for v in ${VARIANTS:-default train-default cublaslt cublaslt-only block-level}; do
+               [block-level]="--xla_gpu_experimental_enable_fusion_block_level_rewriter=true"
+               [triton-only]="--xla_gpu_cublas_fallback=false"
+               [autotune-0]="--xla_gpu_autotune_level=0")
+# triton-only: the autotuner picks among Triton tilings only, so no GEMM goes to cuBLAS and XLA keeps the elementwise
+# work it fused into the GEMMs. autotune-0: no autotuning, default Triton tilings: the program bench/gpu_aot.py
+# compiles on a CPU machine (its bytes: docs/benchmarks.md, session 54). Option names are checked offline with
+# bench/gpu_aot.py against the device's XLA (jax 0.11.2); it rejects, as the device did in session 53,
+# xla_gpu_experimental_enable_triton_softmax_priority_fusion and xla_gpu_unsupported_enable_generic_triton_emitter_for_gemms.
+# train-default also writes its autotuning results ($OUT/autotune_train-default.txt), which bench/gpu_aot.py
+# --autotune-results loads to compile the device's own GEMM choices offline.
+# Variants of the step itself (bench/step_floor.py flags, with train.py's options): the hidden layers as Pallas
+# kernels (vgfm_mjx/agents/pallas_layers.py; rows per program, K step, warps).
+declare -A XA=([pallas]="--pallas-layers" [pallas-16]="--pallas-layers --pallas-tiles 16 32 4"
+               [pallas-64]="--pallas-layers --pallas-tiles 64 32 8" [pallas-w8]="--pallas-layers --pallas-tiles 32 32 8")
+XF[train-default]="--xla_gpu_dump_autotune_results_to=$OUT/autotune_train-default.txt"
+for v in ${VARIANTS:-train-default triton-only autotune-0 pallas pallas-w8 pallas-16}; do
   opt=--train-defaults; [ $v = default ] && opt=
-  echo "== $v: XLA_FLAGS='${XF[$v]}' $opt"
-  XLA_FLAGS="${XF[$v]}" BENCH_VARIANT=$v timeout ${VARIANT_S:-170} python bench/step_floor.py --parts step $opt \
+  opt="$opt ${XA[$v]:-}"
+  echo "== $v: XLA_FLAGS='${XF[$v]:-}' $opt"
+  XLA_FLAGS="${XF[$v]:-}" BENCH_VARIANT=$v timeout ${VARIANT_S:-170} python bench/step_floor.py --parts step $opt \
     --seeds ${SEEDS:-8 40} --chunk 300 --copy-mib 1024 ${EXTRA:-} --json $J --hlo-dir /tmp/hlo6/$v 2>&1 | grep -v Warn | tail -3
-  for f in /tmp/hlo6/$v/*.txt; do [ -f "$f" ] && echo "$f" && python bench/trace_summary.py --hlo $f | head -9; done
+  for f in /tmp/hlo6/$v/*.txt; do [ -f "$f" ] && echo "$f" && python bench/trace_summary.py --hlo $f 2>/dev/null | head -24; done
 done | tee $OUT/variants6.txt
 if [ -n "${PROFILE_SEEDS:-}" ]; then
   BENCH_VARIANT=train-default python bench/train_throughput.py --json /tmp/profile6.jsonl --repeats 1 --chunk 200 \

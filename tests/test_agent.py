@@ -145,3 +145,24 @@ def test_fused_critic_pass_gives_the_two_passes_gradients(agent, state):
         jax.tree_util.tree_map(lambda a, b: np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-6 * float(jnp.abs(a).max())), g0, g1)
     for name in info0:
         np.testing.assert_allclose(info1[name], info0[name], rtol=1e-6)
+
+
+def test_pallas_layers_give_flax_values_and_gradients(agent, state):
+    """The hidden layers as Pallas kernels (here in Pallas's interpreter) and their hand-written backward pass:
+    the same Q values, predictions and update gradients as the flax networks, up to float32 rounding."""
+    pallas = VGFM(agent.config.replace(pallas_layers=True, pallas_tiles=(16, 16, 4)), OBS, ACT)
+    batch, key = _batch(jax.random.PRNGKey(22)), jax.random.PRNGKey(23)
+    t = jax.random.uniform(key, (batch.actions.shape[0], 1))
+    assert 'pallas_call' in str(jax.make_jaxpr(pallas.q_values)(state.critic_params, batch.observations, batch.actions))
+    np.testing.assert_allclose(pallas.q_values(state.critic_params, batch.observations, batch.actions),
+                               agent.q_values(state.critic_params, batch.observations, batch.actions), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(pallas.predict(state.actor_params, batch.observations, batch.actions, t),
+                               agent.predict(state.actor_params, batch.observations, batch.actions, t), rtol=1e-5, atol=1e-6)
+    actor0, critic0, info0 = jax.jit(agent.gradients)(state, batch, key)
+    actor1, critic1, info1 = jax.jit(pallas.gradients)(state, batch, key)
+    for g0, g1 in ((actor0, actor1), (critic0, critic1)):
+        jax.tree_util.tree_map(lambda a, b: np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-5 * float(jnp.abs(a).max())), g0, g1)
+    for name in info0:
+        np.testing.assert_allclose(info1[name], info0[name], rtol=1e-5)
+    with pytest.raises(ValueError, match='float32'):
+        VGFM(agent.config.replace(pallas_layers=True, compute_dtype='bfloat16'), OBS, ACT)

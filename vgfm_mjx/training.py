@@ -66,6 +66,8 @@ class RunConfig:
         d = dict(d)
         agent = dict(d.pop('agent'))
         agent['hidden_dims'] = tuple(agent['hidden_dims'])
+        if 'pallas_tiles' in agent:
+            agent['pallas_tiles'] = tuple(agent['pallas_tiles'])
         for k in ('seeds', 'alphas', 'tasks'):
             d[k] = tuple(d[k])
         return cls(agent=VGFMConfig(**agent), **d)

@@ -20,6 +20,8 @@ import jax
 import jax.numpy as jnp
 import optax
 
+from vgfm_mjx.agents import pallas_layers
+
 Params = Any
 
 
@@ -45,6 +47,10 @@ class VGFMConfig:
     # One online-critic pass over the rows (s, a) of L_critic and (s, a_hat) of L_Q instead of two. The weight
     # gradients come from the first rows only, so the gradients are those of the two passes (up to rounding).
     fused_critic_pass: bool = False
+    # The 512-wide hidden layers as Pallas kernels that keep GEMM, bias, GELU and LayerNorm on chip
+    # (agents/pallas_layers.py; float32; a speed option under test). Tiles: (rows, K step, warps) per kernel.
+    pallas_layers: bool = False
+    pallas_tiles: tuple[int, int, int] = (32, 32, 4)
 
     def replace(self, **kwargs) -> 'VGFMConfig':
         return dataclasses.replace(self, **kwargs)
@@ -191,6 +197,8 @@ class VGFM:
         self.action_dim = action_dim
         if config.compute_dtype not in ('float32', 'bfloat16'):
             raise ValueError(f"compute_dtype must be 'float32' or 'bfloat16', got {config.compute_dtype!r}")
+        if config.pallas_layers and config.compute_dtype != 'float32':
+            raise ValueError('pallas_layers computes in float32: set compute_dtype to float32 or pallas_layers off')
         self.actor = XPredActor(config.hidden_dims, action_dim, config.actor_layer_norm, config.compute_dtype)
         self.critic = QEnsemble(config.hidden_dims, config.num_critics, config.critic_layer_norm, config.compute_dtype)
         self.actor_tx = optax.adam(config.lr)
@@ -218,6 +226,11 @@ class VGFM:
     # ------------------------------------------------------------------------------- flow pieces
     def predict(self, actor_params, obs, noisy_actions, t):
         """a_hat(s, a_t, t); t has shape batch + (1,)."""
+        cfg = self.config
+        if cfg.pallas_layers:
+            x = jnp.concatenate([obs, noisy_actions, t], axis=-1)
+            return pallas_layers.mlp_apply(actor_params['MLP_0'], x, len(cfg.hidden_dims), cfg.actor_layer_norm,
+                                           cfg.pallas_tiles)
         return self.actor.apply({'params': actor_params}, obs, noisy_actions, t)
 
     def velocity(self, a_hat, noisy_actions, t):
@@ -248,6 +261,12 @@ class VGFM:
         return jnp.clip(x, -1.0, 1.0)
 
     def q_values(self, critic_params, obs, actions):
+        cfg = self.config
+        if cfg.pallas_layers:
+            x = jnp.concatenate([obs, actions], axis=-1)
+            mlp = functools.partial(pallas_layers.mlp_apply, x=x, depth=len(cfg.hidden_dims),
+                                    layer_norm=cfg.critic_layer_norm, tiles=cfg.pallas_tiles)
+            return jax.vmap(mlp)(critic_params['VmapMLP_0'])[..., 0]
         return self.critic.apply({'params': critic_params}, obs, actions)
 
     def q_values_param_rows(self, critic_params, obs, actions, n: int):
