@@ -158,6 +158,10 @@ def test_pallas_layers_give_flax_values_and_gradients(agent, state):
                                agent.q_values(state.critic_params, batch.observations, batch.actions), rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(pallas.predict(state.actor_params, batch.observations, batch.actions, t),
                                agent.predict(state.actor_params, batch.observations, batch.actions, t), rtol=1e-5, atol=1e-6)
+    odd = batch.observations[:63], batch.actions[:63]  # rows off the row tile: plain XLA ops
+    assert 'pallas_call' not in str(jax.make_jaxpr(pallas.q_values)(state.critic_params, *odd))
+    np.testing.assert_allclose(pallas.q_values(state.critic_params, *odd), agent.q_values(state.critic_params, *odd),
+                               rtol=1e-5, atol=1e-6)
     actor0, critic0, info0 = jax.jit(agent.gradients)(state, batch, key)
     actor1, critic1, info1 = jax.jit(pallas.gradients)(state, batch, key)
     for g0, g1 in ((actor0, actor1), (critic0, critic1)):

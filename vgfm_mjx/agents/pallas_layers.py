@@ -1,15 +1,16 @@
-"""The MLPs of vgfm.py as functions of their Flax parameters, with each 512-wide hidden layer one Pallas kernel.
+"""The MLPs of vgfm.py as functions of their Flax parameters, with each hidden layer one Pallas kernel.
 
 Why: the float32 training step is bound by the bytes its kernels move (docs/benchmarks.md). XLA computes a hidden
 layer, h = x W + b, u = gelu(h), y = LayerNorm(u), as a GEMM that writes h and then several elementwise and
 reduction kernels that read and write (rows, 512) tensors. The kernel here keeps a block of rows on chip from the
-GEMM's accumulator through bias, GELU and LayerNorm, and writes y (and h, the one residual its backward pass needs).
-The backward pass is XLA code written by hand: it recomputes u and LayerNorm's statistics from h.
+GEMM's accumulator through bias, GELU and LayerNorm, and writes y (and for the backward pass h and LayerNorm's row
+statistics). In the backward pass a second kernel turns dy and h into dh and the column sums of the bias and
+LayerNorm gradients in one pass over a block of rows; XLA's GEMMs then give dx and dW.
 
 Values follow flax's nn.Dense, nn.gelu (tanh form) and nn.LayerNorm (epsilon 1e-6, fast variance) op for op; the
 matrix product runs at TF32 as XLA's float32 default does on a GPU, so results equal flax's to rounding
-(tests/test_agent.py). float32 only. Off a GPU the kernels run in Pallas's interpreter (tests); layers that do not
-fit the tiles (the input and output layers, row counts not a multiple of the row tile) use plain XLA ops.
+(tests/test_agent.py). float32 only. Off a GPU the kernels run in Pallas's interpreter (tests). The output layer
+(1 or 5 wide) and calls whose row count is not a multiple of the row tile use plain XLA ops.
 """
 
 from __future__ import annotations
@@ -55,7 +56,8 @@ def _gelu_derivative(h):
 
 
 def _layer_kernel(x_ref, w_ref, b_ref, s_ref, lb_ref, *out_refs, block_k: int, layer_norm: bool):
-    """One block of rows: acc = x W over K in steps of block_k, then bias, GELU and LayerNorm on chip."""
+    """One block of rows: acc = x W over K in steps of block_k, then bias, GELU and LayerNorm on chip. Outputs y,
+    and for the backward pass h and (with LayerNorm) the rows' mean and 1/std."""
     def step(i, acc):
         xk = x_ref[:, pl.ds(i * block_k, block_k)]
         wk = w_ref[pl.ds(i * block_k, block_k), :]
@@ -63,9 +65,31 @@ def _layer_kernel(x_ref, w_ref, b_ref, s_ref, lb_ref, *out_refs, block_k: int, l
 
     acc = jnp.zeros((x_ref.shape[0], w_ref.shape[1]), jnp.float32)
     h = jax.lax.fori_loop(0, x_ref.shape[1] // block_k, step, acc) + b_ref[...][None, :]
-    out_refs[0][...] = _epilogue(h, s_ref[...][None, :], lb_ref[...][None, :], layer_norm)
+    u = nn.gelu(h)
+    if layer_norm:
+        mean, rstd = _ln_stats(u)
+        u = (u - mean) * (rstd * s_ref[...][None, :]) + lb_ref[...][None, :]
+    out_refs[0][...] = u
     if len(out_refs) > 1:
         out_refs[1][...] = h
+    if len(out_refs) > 2:
+        out_refs[2][...] = mean[:, 0]
+        out_refs[3][...] = rstd[:, 0]
+
+
+def _ln_backward_kernel(dy_ref, h_ref, s_ref, mean_ref, rstd_ref, dh_ref, d_scale_ref, d_ln_bias_ref, d_bias_ref):
+    """One block of rows of a LayerNorm layer's backward pass: dh from dy and h (u recomputed, the statistics saved
+    by the forward pass), and this block's column sums of the scale, LayerNorm-bias and bias gradients."""
+    dy, h = dy_ref[...], h_ref[...]
+    mean, rstd = mean_ref[...][:, None], rstd_ref[...][:, None]
+    xhat = (nn.gelu(h) - mean) * rstd
+    g = dy * s_ref[...][None, :]
+    du = rstd * (g - g.mean(-1, keepdims=True) - xhat * (g * xhat).mean(-1, keepdims=True))
+    dh = du * _gelu_derivative(h)
+    dh_ref[...] = dh
+    d_scale_ref[...] = (dy * xhat).sum(0, keepdims=True)
+    d_ln_bias_ref[...] = dy.sum(0, keepdims=True)
+    d_bias_ref[...] = dh.sum(0, keepdims=True)
 
 
 def _on_gpu() -> bool:
@@ -74,52 +98,63 @@ def _on_gpu() -> bool:
     return (device.platform if device is not None else jax.default_backend()) == 'gpu'
 
 
-def _layer_call(x, kernel, bias, ln_scale, ln_bias, layer_norm: bool, tiles: tuple[int, int, int], with_h: bool):
-    """y (and h) of a hidden layer on 2-d x through the Pallas kernel; vmap adds grid axes."""
+def _pallas(kernel, grid: int, in_specs, out_specs, out_shape, num_warps: int, name: str):
+    gpu = _on_gpu()
+    return pl.pallas_call(kernel, grid=(grid,), in_specs=in_specs, out_specs=out_specs, out_shape=out_shape,
+                          compiler_params=plgpu.CompilerParams(num_warps=num_warps) if gpu else None,
+                          interpret=not gpu, name=name)
+
+
+def _layer_call(x, kernel, bias, ln_scale, ln_bias, layer_norm: bool, tiles: tuple[int, int, int], residuals: bool):
+    """y (and the residuals h, mean, 1/std) of a hidden layer on 2-d x through the Pallas kernel; vmap adds grid
+    axes."""
     block_m, block_k, num_warps = tiles
     rows, k = x.shape
     n = kernel.shape[1]
     vector = pl.BlockSpec((n,), lambda i: (0,))
-    row_block = pl.BlockSpec((block_m, n), lambda i: (i, 0))
-    outs = 2 if with_h else 1
-    gpu = _on_gpu()
-    return pl.pallas_call(
-        functools.partial(_layer_kernel, block_k=block_k, layer_norm=layer_norm),
-        grid=(rows // block_m,),
-        in_specs=[pl.BlockSpec((block_m, k), lambda i: (i, 0)), pl.BlockSpec((k, n), lambda i: (0, 0)),
-                  vector, vector, vector],
-        out_specs=[row_block] * outs,
-        out_shape=[jax.ShapeDtypeStruct((rows, n), jnp.float32)] * outs,
-        compiler_params=plgpu.CompilerParams(num_warps=num_warps) if gpu else None,
-        interpret=not gpu,
-        name='hidden_layer',
-    )(x, kernel, bias, ln_scale, ln_bias)
+    block, stat = pl.BlockSpec((block_m, n), lambda i: (i, 0)), pl.BlockSpec((block_m,), lambda i: (i,))
+    shape, stat_shape = jax.ShapeDtypeStruct((rows, n), jnp.float32), jax.ShapeDtypeStruct((rows,), jnp.float32)
+    outs = [(block, shape)] + ([(block, shape)] if residuals else []) + ([(stat, stat_shape)] * 2
+                                                                      if residuals and layer_norm else [])
+    return _pallas(functools.partial(_layer_kernel, block_k=block_k, layer_norm=layer_norm), rows // block_m,
+                   [pl.BlockSpec((block_m, k), lambda i: (i, 0)), pl.BlockSpec((k, n), lambda i: (0, 0)),
+                    vector, vector, vector],
+                   [o[0] for o in outs], [o[1] for o in outs], num_warps, 'hidden_layer')(
+        x, kernel, bias, ln_scale, ln_bias)
+
+
+def _ln_backward_call(dy, h, ln_scale, mean, rstd, tiles: tuple[int, int, int]):
+    """(dh, d_scale, d_ln_bias, d_bias) of a LayerNorm layer through the backward kernel."""
+    block_m, _, num_warps = tiles
+    rows, n = dy.shape
+    blocks = rows // block_m
+    block, stat = pl.BlockSpec((block_m, n), lambda i: (i, 0)), pl.BlockSpec((block_m,), lambda i: (i,))
+    partial, partial_shape = pl.BlockSpec((1, n), lambda i: (i, 0)), jax.ShapeDtypeStruct((blocks, n), jnp.float32)
+    dh, *partials = _pallas(_ln_backward_kernel, blocks, [block, block, pl.BlockSpec((n,), lambda i: (0,)), stat, stat],
+                            [block] + [partial] * 3, [jax.ShapeDtypeStruct((rows, n), jnp.float32)] + [partial_shape] * 3,
+                            num_warps, 'hidden_layer_backward')(dy, h, ln_scale, mean, rstd)
+    return (dh, *(p.sum(0) for p in partials))
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(5, 6))
 def hidden_layer(x, kernel, bias, ln_scale, ln_bias, layer_norm: bool, tiles: tuple[int, int, int]):
     """gelu(x W + b), then LayerNorm when `layer_norm` (ln_scale and ln_bias are then unused), for 2-d x."""
-    return _layer_call(x, kernel, bias, ln_scale, ln_bias, layer_norm, tiles, with_h=False)[0]
+    return _layer_call(x, kernel, bias, ln_scale, ln_bias, layer_norm, tiles, residuals=False)[0]
 
 
 def _hidden_layer_fwd(x, kernel, bias, ln_scale, ln_bias, layer_norm, tiles):
-    y, h = _layer_call(x, kernel, bias, ln_scale, ln_bias, layer_norm, tiles, with_h=True)
-    return y, (x, kernel, h, ln_scale)
+    y, h, *stats = _layer_call(x, kernel, bias, ln_scale, ln_bias, layer_norm, tiles, residuals=True)
+    return y, (x, kernel, h, ln_scale, *stats)
 
 
 def _hidden_layer_bwd(layer_norm, tiles, residuals, dy):
-    x, kernel, h, ln_scale = residuals
-    u = nn.gelu(h)
+    x, kernel, h, ln_scale, *stats = residuals
     if layer_norm:
-        mean, rstd = _ln_stats(u)
-        xhat = (u - mean) * rstd
-        g = dy * ln_scale
-        du = rstd * (g - g.mean(-1, keepdims=True) - xhat * (g * xhat).mean(-1, keepdims=True))
-        d_scale, d_ln_bias = (dy * xhat).sum(0), dy.sum(0)
-    else:
-        du, d_scale, d_ln_bias = dy, jnp.zeros_like(ln_scale), jnp.zeros_like(ln_scale)
-    dh = du * _gelu_derivative(h)
-    return dh @ kernel.T, x.T @ dh, dh.sum(0), d_scale, d_ln_bias
+        dh, d_scale, d_ln_bias, d_bias = _ln_backward_call(dy, h, ln_scale, *stats, tiles)
+    else:  # XLA fuses this product into the two GEMMs that read dh
+        dh = dy * _gelu_derivative(h)
+        d_scale, d_ln_bias, d_bias = jnp.zeros_like(ln_scale), jnp.zeros_like(ln_scale), dh.sum(0)
+    return dh @ kernel.T, x.T @ dh, d_bias, d_scale, d_ln_bias
 
 
 hidden_layer.defvjp(_hidden_layer_fwd, _hidden_layer_bwd)
@@ -127,14 +162,17 @@ hidden_layer.defvjp(_hidden_layer_fwd, _hidden_layer_bwd)
 
 def mlp_apply(params, x, depth: int, layer_norm: bool, tiles: tuple[int, int, int]):
     """vgfm.MLP(..., dtype='float32').apply({'params': params}, x), its hidden layers through hidden_layer where
-    they fit the tiles (input width a multiple of the K tile, 2-d x with rows a multiple of the row tile)."""
+    x is 2-d with rows a multiple of the row tile. An input width that is not a multiple of the K tile (the input
+    layer's observation and action) is padded with zero columns, and the kernel with zero rows."""
     block_m, block_k, _ = tiles
     for i in range(depth):
         dense = params[f'Dense_{i}']
         ln = params[f'LayerNorm_{i}'] if layer_norm else {'scale': jnp.ones_like(dense['bias']),
                                                           'bias': jnp.zeros_like(dense['bias'])}
-        if x.ndim == 2 and x.shape[0] % block_m == 0 and x.shape[1] % block_k == 0:
-            x = hidden_layer(x, dense['kernel'], dense['bias'], ln['scale'], ln['bias'], layer_norm, tiles)
+        if x.ndim == 2 and x.shape[0] % block_m == 0:
+            pad = -x.shape[1] % block_k
+            x_in, kernel = jnp.pad(x, ((0, 0), (0, pad))), jnp.pad(dense['kernel'], ((0, pad), (0, 0)))
+            x = hidden_layer(x_in, kernel, dense['bias'], ln['scale'], ln['bias'], layer_norm, tiles)
         else:
             x = _epilogue(_dense(x, dense['kernel'], dense['bias']), ln['scale'], ln['bias'], layer_norm)
     last = params[f'Dense_{depth}']
