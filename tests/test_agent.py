@@ -139,12 +139,18 @@ def test_fused_critic_pass_gives_the_two_passes_gradients(agent, state):
     trained = state
     for i in range(20):
         trained, _ = update(trained, _batch(jax.random.PRNGKey(30 + i)), jax.random.PRNGKey(50 + i))
-    actor0, critic0, info0 = jax.jit(agent.gradients)(trained, batch, key)
-    actor1, critic1, info1 = jax.jit(fused.gradients)(trained, batch, key)
+    _assert_same_gradients(agent, fused, trained, batch, key, atol_scale=1e-6, info_rtol=1e-6)
+
+
+def _assert_same_gradients(agent, other, state, batch, key, atol_scale, info_rtol):
+    """`other`'s update gradients and metrics equal `agent`'s to rounding."""
+    actor0, critic0, info0 = jax.jit(agent.gradients)(state, batch, key)
+    actor1, critic1, info1 = jax.jit(other.gradients)(state, batch, key)
     for g0, g1 in ((actor0, actor1), (critic0, critic1)):
-        jax.tree_util.tree_map(lambda a, b: np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-6 * float(jnp.abs(a).max())), g0, g1)
+        jax.tree_util.tree_map(
+            lambda a, b: np.testing.assert_allclose(b, a, rtol=1e-4, atol=atol_scale * float(jnp.abs(a).max())), g0, g1)
     for name in info0:
-        np.testing.assert_allclose(info1[name], info0[name], rtol=1e-6)
+        np.testing.assert_allclose(info1[name], info0[name], rtol=info_rtol)
 
 
 def test_pallas_layers_give_flax_values_and_gradients(agent, state):
@@ -162,11 +168,6 @@ def test_pallas_layers_give_flax_values_and_gradients(agent, state):
     assert 'pallas_call' not in str(jax.make_jaxpr(pallas.q_values)(state.critic_params, *odd))
     np.testing.assert_allclose(pallas.q_values(state.critic_params, *odd), agent.q_values(state.critic_params, *odd),
                                rtol=1e-5, atol=1e-6)
-    actor0, critic0, info0 = jax.jit(agent.gradients)(state, batch, key)
-    actor1, critic1, info1 = jax.jit(pallas.gradients)(state, batch, key)
-    for g0, g1 in ((actor0, actor1), (critic0, critic1)):
-        jax.tree_util.tree_map(lambda a, b: np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-5 * float(jnp.abs(a).max())), g0, g1)
-    for name in info0:
-        np.testing.assert_allclose(info1[name], info0[name], rtol=1e-5)
+    _assert_same_gradients(agent, pallas, state, batch, key, atol_scale=1e-5, info_rtol=1e-5)
     with pytest.raises(ValueError, match='float32'):
         VGFM(agent.config.replace(pallas_layers=True, compute_dtype='bfloat16'), OBS, ACT)
