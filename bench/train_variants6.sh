@@ -4,8 +4,8 @@
 # XLA's byte count of the compiled step, its measured time in the scanned loop, the actor checksum, and the step's
 # optimized HLO, summarised as bytes per source scope (bench/trace_summary.py --hlo). All but `default` compile
 # with train.py's own options (CONCURRENT on a GPU); `train-default` is their baseline. One device call, nothing
-# carried. VARIANTS picks a subset, SEEDS the seed counts; PROFILE_SEEDS=N also traces train-default at N seeds and
-# splits its device time by scope. EXTRA: more step_floor.py flags (a quick local try: "--hidden 64 --dataset-size 5000").
+# carried. VARIANTS picks a subset, SEEDS the seed counts; PROFILE_SEEDS=N also traces PROFILE_VARIANTS at N seeds
+# and splits their device time by scope. EXTRA: more step_floor.py flags (a quick local try: "--hidden 64 --dataset-size 5000").
 set -u
 export PYTHONUNBUFFERED=1
 J=$OUT/step_floor6.jsonl
@@ -36,12 +36,17 @@ for v in ${VARIANTS:-train-default triton-only autotune-0 pallas pallas-w8 palla
     --seeds ${SEEDS:-8 40} --chunk 300 --copy-mib 1024 ${EXTRA:-} --json $J --hlo-dir /tmp/hlo6/$v 2>&1 | grep -v Warn | tail -3
   for f in /tmp/hlo6/$v/*.txt; do [ -f "$f" ] && echo "$f" && python bench/trace_summary.py --hlo $f 2>/dev/null | head -24; done
 done | tee $OUT/variants6.txt
+# PROFILE_SEEDS=N traces each of PROFILE_VARIANTS (default train-default; any variant above) at N seeds: device time
+# per kernel and per scope (bench/trace_summary.py), e.g. PROFILE_VARIANTS="train-default pallas".
 if [ -n "${PROFILE_SEEDS:-}" ]; then
-  BENCH_VARIANT=train-default python bench/train_throughput.py --json /tmp/profile6.jsonl --repeats 1 --chunk 200 \
-    --seeds $PROFILE_SEEDS --reference-steps 0 --train-defaults --profile /tmp/trace6 2>&1 | grep -v Warn | tail -2
-  python bench/trace_summary.py /tmp/trace6 --top 30 --hlo /tmp/trace6/hlo.txt > $OUT/trace6_$PROFILE_SEEDS.txt
-  gzip -c /tmp/trace6/hlo.txt > $OUT/trace6_hlo.txt.gz  # the traced program's own names (the one-step HLO's differ)
-  tail -12 $OUT/trace6_$PROFILE_SEEDS.txt
+  for v in ${PROFILE_VARIANTS:-train-default}; do
+    XLA_FLAGS="${XF[$v]:-}" BENCH_VARIANT=$v python bench/train_throughput.py --json /tmp/profile6.jsonl --repeats 1 \
+      --chunk 200 --seeds $PROFILE_SEEDS --reference-steps 0 --train-defaults ${XA[$v]:-} --profile /tmp/trace6_$v \
+      2>&1 | grep -v Warn | tail -2
+    python bench/trace_summary.py /tmp/trace6_$v --top 30 --hlo /tmp/trace6_$v/hlo.txt > $OUT/trace6_${v}_$PROFILE_SEEDS.txt
+    gzip -c /tmp/trace6_$v/hlo.txt > $OUT/trace6_${v}_hlo.txt.gz  # the traced program's own names
+    tail -12 $OUT/trace6_${v}_$PROFILE_SEEDS.txt
+  done
 fi
 tar czf $OUT/hlo6.tgz -C /tmp hlo6 2>/dev/null
 python - $J <<'EOF'
