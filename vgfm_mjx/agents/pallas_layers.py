@@ -40,11 +40,12 @@ def _ln_stats(u):
 
 
 def _epilogue(h, ln_scale, ln_bias, layer_norm: bool):
+    """gelu(h), then LayerNorm when `layer_norm`; with the rows' mean and 1/std (None without LayerNorm)."""
     u = nn.gelu(h)
     if not layer_norm:
-        return u
+        return u, None, None
     mean, rstd = _ln_stats(u)
-    return (u - mean) * (rstd * ln_scale) + ln_bias
+    return (u - mean) * (rstd * ln_scale) + ln_bias, mean, rstd
 
 
 def _gelu_derivative(h):
@@ -65,11 +66,8 @@ def _layer_kernel(x_ref, w_ref, b_ref, s_ref, lb_ref, *out_refs, block_k: int, l
 
     acc = jnp.zeros((x_ref.shape[0], w_ref.shape[1]), jnp.float32)
     h = jax.lax.fori_loop(0, x_ref.shape[1] // block_k, step, acc) + b_ref[...][None, :]
-    u = nn.gelu(h)
-    if layer_norm:
-        mean, rstd = _ln_stats(u)
-        u = (u - mean) * (rstd * s_ref[...][None, :]) + lb_ref[...][None, :]
-    out_refs[0][...] = u
+    y, mean, rstd = _epilogue(h, s_ref[...][None, :], lb_ref[...][None, :], layer_norm)
+    out_refs[0][...] = y
     if len(out_refs) > 1:
         out_refs[1][...] = h
     if len(out_refs) > 2:
@@ -174,6 +172,6 @@ def mlp_apply(params, x, depth: int, layer_norm: bool, tiles: tuple[int, int, in
             x_in, kernel = jnp.pad(x, ((0, 0), (0, pad))), jnp.pad(dense['kernel'], ((0, pad), (0, 0)))
             x = hidden_layer(x_in, kernel, dense['bias'], ln['scale'], ln['bias'], layer_norm, tiles)
         else:
-            x = _epilogue(_dense(x, dense['kernel'], dense['bias']), ln['scale'], ln['bias'], layer_norm)
+            x = _epilogue(_dense(x, dense['kernel'], dense['bias']), ln['scale'], ln['bias'], layer_norm)[0]
     last = params[f'Dense_{depth}']
     return _dense(x, last['kernel'], last['bias'])
