@@ -28,7 +28,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from bench.train_throughput import VARIANT, bench_compiled, synthetic_data  # noqa: E402
+from bench.train_throughput import VARIANT, add_pallas_arguments, bench_compiled, pallas_fields, synthetic_data  # noqa: E402
 from vgfm_mjx.agents.vgfm import VGFM, VGFMConfig  # noqa: E402
 from vgfm_mjx.training import DeviceData, gpu_chunk_compiler_options, init_members, make_train_chunk, sample_batch  # noqa: E402
 
@@ -119,17 +119,14 @@ def main() -> int:
     p.add_argument('--train-defaults', action='store_true',
                    help="compile with train.py's XLA options (training.gpu_chunk_compiler_options)")
     p.add_argument('--hlo-dir', help="write each counted step's optimized HLO text here")
-    p.add_argument('--pallas-layers', action='store_true', help='VGFMConfig.pallas_layers: hidden layers as Pallas kernels')
-    p.add_argument('--pallas-tiles', type=int, nargs=3, metavar=('ROWS', 'K', 'WARPS'), help='VGFMConfig.pallas_tiles')
+    add_pallas_arguments(p)
     p.add_argument('--json', help='append the rows here (JSON lines)')
     args = p.parse_args()
     options = gpu_chunk_compiler_options() if args.train_defaults else None
     if args.hlo_dir:
         os.makedirs(args.hlo_dir, exist_ok=True)
 
-    config = VGFMConfig(hidden_dims=tuple(args.hidden), compute_dtype=args.compute_dtype, pallas_layers=args.pallas_layers)
-    if args.pallas_tiles:
-        config = config.replace(pallas_tiles=tuple(args.pallas_tiles))
+    config = VGFMConfig(hidden_dims=tuple(args.hidden), compute_dtype=args.compute_dtype, **pallas_fields(args))
     agent = VGFM(config, obs_dim=28, action_dim=5)
     offline = synthetic_data(args.dataset_size, 28, 5)
     device = jax.devices()[0]

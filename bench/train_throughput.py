@@ -117,6 +117,16 @@ def bench_reference_loop(agent, data, steps: int) -> dict:
             'steps_per_s': steps / t, 'seed_steps_per_s': steps / t, 'spread': 0.0, 'finite': True}
 
 
+def add_pallas_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument('--pallas-layers', action='store_true', help='VGFMConfig.pallas_layers: hidden layers as Pallas kernels')
+    p.add_argument('--pallas-tiles', type=int, nargs=3, metavar=('ROWS', 'K', 'WARPS'), help='VGFMConfig.pallas_tiles')
+
+
+def pallas_fields(args) -> dict:
+    """The VGFMConfig fields add_pallas_arguments' flags set."""
+    return {'pallas_layers': args.pallas_layers, **({'pallas_tiles': tuple(args.pallas_tiles)} if args.pallas_tiles else {})}
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument('--seeds', type=int, nargs='+', default=[1, 8, 40])
@@ -130,8 +140,7 @@ def main() -> int:
     p.add_argument('--matmul-precision', default=None, help="jax_default_matmul_precision (e.g. tensorfloat32)")
     p.add_argument('--compute-dtype', default='float32', choices=['float32', 'bfloat16'])
     p.add_argument('--fused-critic-pass', action='store_true', help='VGFMConfig.fused_critic_pass: one online-critic pass for both losses')
-    p.add_argument('--pallas-layers', action='store_true', help='VGFMConfig.pallas_layers: hidden layers as Pallas kernels')
-    p.add_argument('--pallas-tiles', type=int, nargs=3, metavar=('ROWS', 'K', 'WARPS'), help='VGFMConfig.pallas_tiles')
+    add_pallas_arguments(p)
     p.add_argument('--prng', default=None, help="jax_default_prng_impl (e.g. rbg)")
     p.add_argument('--profile', help='write a perfetto trace of the first --seeds value here')
     p.add_argument('--train-defaults', action='store_true',
@@ -144,9 +153,7 @@ def main() -> int:
     if args.matmul_precision:
         jax.config.update('jax_default_matmul_precision', args.matmul_precision)
     cfg = VGFMConfig(hidden_dims=tuple(args.hidden), target_flow_steps=args.target_flow_steps, compute_dtype=args.compute_dtype,
-                     fused_critic_pass=args.fused_critic_pass, pallas_layers=args.pallas_layers)
-    if args.pallas_tiles:
-        cfg = cfg.replace(pallas_tiles=tuple(args.pallas_tiles))
+                     fused_critic_pass=args.fused_critic_pass, **pallas_fields(args))
     agent = VGFM(cfg, obs_dim=28, action_dim=5)
     data = synthetic_data(args.dataset_size, 28, 5)
     device = jax.devices()[0]

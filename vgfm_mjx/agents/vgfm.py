@@ -47,8 +47,9 @@ class VGFMConfig:
     # One online-critic pass over the rows (s, a) of L_critic and (s, a_hat) of L_Q instead of two. The weight
     # gradients come from the first rows only, so the gradients are those of the two passes (up to rounding).
     fused_critic_pass: bool = False
-    # The 512-wide hidden layers as Pallas kernels that keep GEMM, bias, GELU and LayerNorm on chip
-    # (agents/pallas_layers.py; float32; a speed option under test). Tiles: (rows, K step, warps) per kernel.
+    # The hidden layers as Pallas kernels that keep GEMM, bias, GELU and LayerNorm on chip (agents/pallas_layers.py;
+    # float32; a speed option under test; the fused critic pass keeps XLA's layers for its online critic).
+    # Tiles: (rows, K step, warps) per kernel.
     pallas_layers: bool = False
     pallas_tiles: tuple[int, int, int] = (32, 32, 4)
 
