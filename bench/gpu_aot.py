@@ -39,9 +39,9 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import jax  # noqa: E402
 
-from bench.trace_summary import hlo_kernels, print_scope_bytes  # noqa: E402
+from bench.trace_summary import bytes_by, hlo_kernels, print_scope_bytes  # noqa: E402
 from vgfm_mjx.agents.vgfm import VGFM, VGFMConfig  # noqa: E402
-from vgfm_mjx.training import DeviceData, SCHEDULING_FLAG, init_members, make_train_chunk  # noqa: E402
+from vgfm_mjx.training import DeviceData, gpu_chunk_compiler_options, init_members, make_train_chunk  # noqa: E402
 
 TARGETS = os.path.join(os.path.dirname(os.path.abspath(__file__)), 'gpu_targets')
 
@@ -108,7 +108,7 @@ def main() -> int:
     args = p.parse_args()
 
     sharding = gpu_sharding(args.target)
-    options = {} if args.no_train_defaults else {SCHEDULING_FLAG: 'CONCURRENT'}  # training.gpu_chunk_compiler_options
+    options = {} if args.no_train_defaults else gpu_chunk_compiler_options('gpu')
     options.update(_pairs(args.option, '--option'))
     if args.autotune_results:
         options['xla_gpu_load_autotune_results_from'] = os.path.abspath(args.autotune_results)
@@ -137,12 +137,10 @@ def main() -> int:
         if args.hlo_dir:
             with open(os.path.join(args.hlo_dir, f'step_{args.label or "aot"}_{seeds}.txt'), 'w') as f:
                 f.write(text)
-        by = lambda field: {k: sum(v['bytes'] for v in kernels.values() if v[field] == k)  # noqa: E731
-                            for k in sorted({v[field] for v in kernels.values()})}
         rows.append({'label': args.label, 'target': args.target, 'jax': jax.__version__, 'seeds': seeds,
                      'options': options, 'config': overrides, 'kernels': len(kernels),
-                     'bytes': sum(v['bytes'] for v in kernels.values()), 'bytes_by_scope': by('scope'),
-                     'bytes_by_kind': by('kind')})
+                     'bytes': sum(v['bytes'] for v in kernels.values()), 'bytes_by_scope': dict(bytes_by(kernels, 'scope')),
+                     'bytes_by_kind': dict(bytes_by(kernels, 'kind'))})
     if args.json:
         with open(args.json, 'a') as f:
             for r in rows:

@@ -106,13 +106,18 @@ def _kernel_for(event: dict, kernels: dict[str, dict], by_kernel_name: dict[str,
     return None
 
 
-def print_scope_bytes(kernels: dict[str, dict], field: str = 'scope') -> None:
+def bytes_by(kernels: dict[str, dict], field: str) -> collections.Counter:
     """Bytes per source scope (field='scope') or per kind of kernel (field='kind')."""
     per = collections.Counter()
-    count = collections.Counter()
     for k in kernels.values():
         per[k[field]] += k['bytes']
-        count[k[field]] += 1
+    return per
+
+
+def print_scope_bytes(kernels: dict[str, dict], field: str = 'scope') -> None:
+    """Bytes and kernel counts per source scope (field='scope') or per kind of kernel (field='kind')."""
+    per = bytes_by(kernels, field)
+    count = collections.Counter(k[field] for k in kernels.values())
     total = sum(per.values())
     if field == 'scope':
         print(f'HLO estimate: {len(kernels)} kernel-level instructions, {total / 1e9:.3f} GB')

@@ -133,7 +133,7 @@ def init_members(agent: VGFM, members: list[dict], tasks: tuple[int, ...]):
 SCHEDULING_FLAG = 'xla_gpu_command_buffer_scheduling_mode'
 
 
-def gpu_chunk_compiler_options() -> dict:
+def gpu_chunk_compiler_options(backend: str | None = None) -> dict:
     """XLA options train.py compiles its training chunk with: on a GPU, CONCURRENT command-buffer scheduling.
 
     XLA's default (LHS) makes each command of a CUDA graph wait for the one before, so the update's independent
@@ -142,8 +142,8 @@ def gpu_chunk_compiler_options() -> dict:
     and 1.11x at 8 seeds in bfloat16, with parameters equal to rounding (docs/benchmarks.md, session 52); this route
     on an H200: 1.14x at 8 seeds, 1.01x at 40 (session 53). Only the training chunk gets it: evaluation (MuJoCo
     Warp's FFI calls among others) keeps XLA's default. A mode the user sets in XLA_FLAGS wins; nothing is set on
-    other backends."""
-    if jax.default_backend() != 'gpu' or SCHEDULING_FLAG in os.environ.get('XLA_FLAGS', ''):
+    other backends. `backend`: the one compiled for (default: jax's; bench/gpu_aot.py compiles for an absent GPU)."""
+    if (backend or jax.default_backend()) != 'gpu' or SCHEDULING_FLAG in os.environ.get('XLA_FLAGS', ''):
         return {}
     return {SCHEDULING_FLAG: 'CONCURRENT'}
 

@@ -112,8 +112,9 @@ def _layer_call(x, kernel, bias, ln_scale, ln_bias, layer_norm: bool, tiles: tup
     vector = pl.BlockSpec((n,), lambda i: (0,))
     block, stat = pl.BlockSpec((block_m, n), lambda i: (i, 0)), pl.BlockSpec((block_m,), lambda i: (i,))
     shape, stat_shape = jax.ShapeDtypeStruct((rows, n), jnp.float32), jax.ShapeDtypeStruct((rows,), jnp.float32)
-    outs = [(block, shape)] + ([(block, shape)] if residuals else []) + ([(stat, stat_shape)] * 2
-                                                                      if residuals and layer_norm else [])
+    outs = [(block, shape)]
+    if residuals:
+        outs += [(block, shape)] + ([(stat, stat_shape)] * 2 if layer_norm else [])
     return _pallas(functools.partial(_layer_kernel, block_k=block_k, layer_norm=layer_norm), rows // block_m,
                    [pl.BlockSpec((block_m, k), lambda i: (i, 0)), pl.BlockSpec((k, n), lambda i: (0, 0)),
                     vector, vector, vector],
