@@ -251,3 +251,20 @@ def test_a_failed_evaluation_beside_training_stops_the_run(tmp_path, monkeypatch
         train(_eval_cfg(60), run, data=_data(tasks=(1,)), progress=False, eval_overlap='on')
     assert [r[0] for r in _eval_rows(run)] == [20, 20]  # the one evaluation that ended
     assert Checkpointer(run, create=False).steps() == [20, 40]  # saved before its evaluation began
+
+
+def test_pallas_layers_train_members_as_the_flax_networks_do():
+    """VGFMConfig.pallas_layers inside the compiled loop (the kernels vmapped over members, in Pallas's interpreter
+    here): after a few updates of two members, the same parameters as the flax networks, up to float32 rounding.
+    Adam's first updates hardly depend on the gradients' scale, so that is checked in test_agent.py."""
+    data = DeviceData.from_offline(_data())
+    members = [dict(member=0, seed=0, alpha=1.0, task=1), dict(member=1, seed=4, alpha=10.0, task=2)]
+    finals = []
+    for config in (SMALL, SMALL.replace(pallas_layers=True, pallas_tiles=(16, 16, 4))):
+        agent = build_agent(config, 6, 2)
+        finals.append(make_train_chunk(agent)(init_members(agent, members, (1, 2)), data, 3)[0])
+    flax_state, pallas_state = finals
+    for a, b in zip(_leaves(pallas_state.actor_params) + _leaves(pallas_state.critic_params),
+                    _leaves(flax_state.actor_params) + _leaves(flax_state.critic_params)):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
+    assert not np.allclose(_leaves(pallas_state.critic_params)[-1][0], _leaves(pallas_state.critic_params)[-1][1])
