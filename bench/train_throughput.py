@@ -120,11 +120,14 @@ def bench_reference_loop(agent, data, steps: int) -> dict:
 def add_pallas_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument('--pallas-layers', action='store_true', help='VGFMConfig.pallas_layers: hidden layers as Pallas kernels')
     p.add_argument('--pallas-tiles', type=int, nargs=3, metavar=('ROWS', 'K', 'WARPS'), help='VGFMConfig.pallas_tiles')
+    p.add_argument('--pallas-xla-gemm', action='store_true', help="VGFMConfig.pallas_xla_gemm: XLA's GEMMs, Pallas "
+                   'epilogues')
 
 
 def pallas_fields(args) -> dict:
     """The VGFMConfig fields add_pallas_arguments' flags set."""
-    return {'pallas_layers': args.pallas_layers, **({'pallas_tiles': tuple(args.pallas_tiles)} if args.pallas_tiles else {})}
+    return {'pallas_layers': args.pallas_layers, 'pallas_xla_gemm': args.pallas_xla_gemm,
+            **({'pallas_tiles': tuple(args.pallas_tiles)} if args.pallas_tiles else {})}
 
 
 def main() -> int:

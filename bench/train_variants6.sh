@@ -25,11 +25,13 @@ declare -A XF=([default]="" [train-default]=""
 # --autotune-results loads to compile the device's own GEMM choices offline.
 # Variants of the step itself (bench/step_floor.py flags, with train.py's options): the hidden layers as Pallas
 # kernels (vgfm_mjx/agents/pallas_layers.py; rows per program, K step, warps). Every program reads its matrix's whole
-# weight, so 64 rows per program read the weights half as often from L2 as 32 (docs/benchmarks.md, session 55).
+# weight, so 64 rows per program read the weights half as often from L2 as 32 (docs/benchmarks.md, session 55); on
+# an H200 every tiling was slower than train-default (session 56). pallas-epi: XLA's GEMMs, Pallas epilogues.
 declare -A XA=([pallas]="--pallas-layers" [pallas-16]="--pallas-layers --pallas-tiles 16 32 4"
-               [pallas-64]="--pallas-layers --pallas-tiles 64 32 8" [pallas-w8]="--pallas-layers --pallas-tiles 32 32 8")
+               [pallas-64]="--pallas-layers --pallas-tiles 64 32 8" [pallas-w8]="--pallas-layers --pallas-tiles 32 32 8"
+               [pallas-w4]="--pallas-layers --pallas-tiles 32 32 4" [pallas-epi]="--pallas-layers --pallas-xla-gemm")
 XF[train-default]="--xla_gpu_dump_autotune_results_to=$OUT/autotune_train-default.txt"
-for v in ${VARIANTS:-train-default pallas pallas-64 triton-only autotune-0 pallas-w8}; do
+for v in ${VARIANTS:-train-default pallas-epi pallas triton-only autotune-0}; do
   opt=--train-defaults; [ $v = default ] && opt=
   opt="$opt ${XA[$v]:-}"
   echo "== $v: XLA_FLAGS='${XF[$v]:-}' $opt"

@@ -153,10 +153,19 @@ def _assert_same_gradients(agent, other, state, batch, key, atol_scale, info_rto
         np.testing.assert_allclose(info1[name], info0[name], rtol=info_rtol)
 
 
-def test_pallas_layers_give_flax_values_and_gradients(agent, state):
-    """The hidden layers as Pallas kernels (here in Pallas's interpreter) and their hand-written backward pass:
-    the same Q values, predictions and update gradients as the flax networks, up to float32 rounding."""
-    pallas = VGFM(agent.config.replace(pallas_layers=True, pallas_tiles=(16, 16, 4)), OBS, ACT)
+@pytest.mark.parametrize('xla_gemm', [False, True])
+def test_pallas_layers_give_flax_values_and_gradients(agent, state, xla_gemm):
+    """The hidden layers as Pallas kernels (here in Pallas's interpreter; with xla_gemm only their epilogues) and
+    their hand-written backward pass: the same Q values, predictions and update gradients as the flax networks, up to
+    float32 rounding."""
+    pallas = VGFM(agent.config.replace(pallas_layers=True, pallas_tiles=(16, 16, 4), pallas_xla_gemm=xla_gemm), OBS, ACT)
+    # Initial biases and LayerNorm parameters are 0 and 1: jitter every leaf so that a kernel that drops or
+    # misplaces one of them shows.
+    leaves, treedef = jax.tree_util.tree_flatten((state.actor_params, state.critic_params, state.target_critic_params))
+    keys = jax.random.split(jax.random.PRNGKey(24), len(leaves))
+    actor, critic, target = jax.tree_util.tree_unflatten(
+        treedef, [x + 0.1 * jax.random.normal(k, x.shape) for x, k in zip(leaves, keys)])
+    state = state.replace(actor_params=actor, critic_params=critic, target_critic_params=target)
     batch, key = _batch(jax.random.PRNGKey(22)), jax.random.PRNGKey(23)
     t = jax.random.uniform(key, (batch.actions.shape[0], 1))
     assert 'pallas_call' in str(jax.make_jaxpr(pallas.q_values)(state.critic_params, batch.observations, batch.actions))
@@ -171,3 +180,5 @@ def test_pallas_layers_give_flax_values_and_gradients(agent, state):
     _assert_same_gradients(agent, pallas, state, batch, key, atol_scale=1e-5, info_rtol=1e-5)
     with pytest.raises(ValueError, match='float32'):
         VGFM(agent.config.replace(pallas_layers=True, compute_dtype='bfloat16'), OBS, ACT)
+    with pytest.raises(ValueError, match='pallas_layers'):
+        VGFM(agent.config.replace(pallas_xla_gemm=True), OBS, ACT)

@@ -49,9 +49,11 @@ class VGFMConfig:
     fused_critic_pass: bool = False
     # The hidden layers as Pallas kernels that keep GEMM, bias, GELU and LayerNorm on chip (agents/pallas_layers.py;
     # float32; a speed option under test; the fused critic pass keeps XLA's layers for its online critic).
-    # Tiles: (rows, K step, warps) per kernel.
+    # Tiles: (rows, K step, warps) per kernel. pallas_xla_gemm keeps XLA's GEMMs (cuBLAS) and leaves Pallas only
+    # the epilogues (bias, GELU, LayerNorm; the K step is then unused).
     pallas_layers: bool = False
-    pallas_tiles: tuple[int, int, int] = (32, 32, 4)
+    pallas_tiles: tuple[int, int, int] = (32, 32, 16)
+    pallas_xla_gemm: bool = False
 
     def replace(self, **kwargs) -> 'VGFMConfig':
         return dataclasses.replace(self, **kwargs)
@@ -200,6 +202,8 @@ class VGFM:
             raise ValueError(f"compute_dtype must be 'float32' or 'bfloat16', got {config.compute_dtype!r}")
         if config.pallas_layers and config.compute_dtype != 'float32':
             raise ValueError('pallas_layers computes in float32: set compute_dtype to float32 or pallas_layers off')
+        if config.pallas_xla_gemm and not config.pallas_layers:
+            raise ValueError('pallas_xla_gemm is a mode of pallas_layers: set pallas_layers too')
         self.actor = XPredActor(config.hidden_dims, action_dim, config.actor_layer_norm, config.compute_dtype)
         self.critic = QEnsemble(config.hidden_dims, config.num_critics, config.critic_layer_norm, config.compute_dtype)
         self.actor_tx = optax.adam(config.lr)
@@ -231,7 +235,7 @@ class VGFM:
         if cfg.pallas_layers:
             x = jnp.concatenate([obs, noisy_actions, t], axis=-1)
             return pallas_layers.mlp_apply(actor_params['MLP_0'], x, len(cfg.hidden_dims), cfg.actor_layer_norm,
-                                           cfg.pallas_tiles)
+                                           cfg.pallas_tiles, cfg.pallas_xla_gemm)
         return self.actor.apply({'params': actor_params}, obs, noisy_actions, t)
 
     def velocity(self, a_hat, noisy_actions, t):
@@ -266,7 +270,8 @@ class VGFM:
         if cfg.pallas_layers:
             x = jnp.concatenate([obs, actions], axis=-1)
             mlp = functools.partial(pallas_layers.mlp_apply, x=x, depth=len(cfg.hidden_dims),
-                                    layer_norm=cfg.critic_layer_norm, tiles=cfg.pallas_tiles)
+                                    layer_norm=cfg.critic_layer_norm, tiles=cfg.pallas_tiles,
+                                    xla_gemm=cfg.pallas_xla_gemm)
             return jax.vmap(mlp)(critic_params['VmapMLP_0'])[..., 0]
         return self.critic.apply({'params': critic_params}, obs, actions)
 
