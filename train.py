@@ -57,6 +57,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help='network activations/matmuls (default float32; bfloat16 is faster on GPUs, see docs/benchmarks.md)')
     p.add_argument('--fused-critic-pass', type=parse_bool,
                    help='one online-critic pass for the critic loss and L_Q, same gradients (default false; docs/benchmarks.md)')
+    p.add_argument('--pallas-layers', choices=('off', 'epilogues', 'fused'), default='off',
+                   help="GPU speed option: hidden layers' bias, GELU and LayerNorm as Pallas kernels beside XLA's GEMMs "
+                        "(epilogues; 1.13x at 40 seeds on an H200) or fused with them (fused, slower); same values "
+                        "to rounding; default off (docs/benchmarks.md)")
     p.add_argument('--dataset-dir', help='where OGBench dataset files are (default ~/.ogbench/data)')
     p.add_argument('--generate-missing', action='store_true', help='generate a missing dataset with OGBench oracles')
     p.add_argument('--run-dir', help='output folder (default runs/<env>-<time>)')
@@ -151,7 +155,7 @@ def main(argv=None) -> int:
         print(f'VGFM on {cfg.env_id}: {len(members)} members (seeds {list(cfg.seeds)} x alpha {list(cfg.alphas)} x '
               f'tasks {list(cfg.tasks)}), {cfg.steps} steps, run dir {run_dir}', file=sys.stderr)
         summary = train(cfg, run_dir, resume=args.resume, progress=not args.no_progress,
-                        eval_overlap=args.eval_overlap)
+                        eval_overlap=args.eval_overlap, pallas_layers=args.pallas_layers)
     except (ValueError, RunDirError, ConfigMismatchError, CheckpointError, DatasetMissingError, TrainingDivergedError,
             PhysicsOverflowError) as e:
         return fail(e)

@@ -108,3 +108,16 @@ def test_resume_with_a_different_config(smoke_run, capsys, cube_dataset_dir):
 def test_eval_of_missing_run(tmp_path):
     proc = _run(['eval.py', '--run-dir', str(tmp_path / 'nope')])
     assert proc.returncode == 2 and 'does not exist' in proc.stderr
+
+
+def test_pallas_layers_need_a_gpu(capsys, tmp_path, monkeypatch):
+    run_dir = tmp_path / 'run'
+    code, err = _main(['--run-dir', str(run_dir), '--pallas-layers', 'epilogues', '--steps', '10'], capsys)
+    assert code == 2 and 'NVIDIA GPU' in err and 'leave it off' in err and not run_dir.exists()
+    from vgfm_mjx import runner
+    from vgfm_mjx.agents.vgfm import VGFMConfig
+
+    monkeypatch.setattr(runner.jax, 'default_backend', lambda: 'gpu')
+    assert runner.training_agent_config(VGFMConfig(), 'epilogues') == VGFMConfig(pallas_layers=True, pallas_xla_gemm=True)
+    assert runner.training_agent_config(VGFMConfig(), 'fused') == VGFMConfig(pallas_layers=True)
+    assert runner.training_agent_config(VGFMConfig(), 'off') == VGFMConfig()

@@ -253,14 +253,15 @@ def test_a_failed_evaluation_beside_training_stops_the_run(tmp_path, monkeypatch
     assert Checkpointer(run, create=False).steps() == [20, 40]  # saved before its evaluation began
 
 
-def test_pallas_layers_train_members_as_the_flax_networks_do():
+@pytest.mark.parametrize('xla_gemm', [False, True])
+def test_pallas_layers_train_members_as_the_flax_networks_do(xla_gemm):
     """VGFMConfig.pallas_layers inside the compiled loop (the kernels vmapped over members, in Pallas's interpreter
-    here): after a few updates of two members, the same parameters as the flax networks, up to float32 rounding.
+    here; with xla_gemm only the epilogues): after a few updates of two members, the same parameters as the flax networks, up to float32 rounding.
     Adam's first updates hardly depend on the gradients' scale, so that is checked in test_agent.py."""
     data = DeviceData.from_offline(_data())
     members = [dict(member=0, seed=0, alpha=1.0, task=1), dict(member=1, seed=4, alpha=10.0, task=2)]
     finals = []
-    for config in (SMALL, SMALL.replace(pallas_layers=True, pallas_tiles=(16, 16, 4))):
+    for config in (SMALL, SMALL.replace(pallas_layers=True, pallas_tiles=(16, 16, 4), pallas_xla_gemm=xla_gemm)):
         agent = build_agent(config, 6, 2)
         finals.append(make_train_chunk(agent)(init_members(agent, members, (1, 2)), data, 3)[0])
     flax_state, pallas_state = finals

@@ -68,6 +68,20 @@ def check_run_dir(cfg: RunConfig, run_dir: str, resume: bool) -> int | None:
 
 
 EVAL_OVERLAP = ('auto', 'on', 'off')
+PALLAS_LAYERS = {'off': {}, 'epilogues': {'pallas_layers': True, 'pallas_xla_gemm': True},
+                 'fused': {'pallas_layers': True}}
+
+
+def training_agent_config(agent_config, pallas_layers: str):
+    """The agent config the training chunk compiles: `pallas_layers` (agents/pallas_layers.py) changes how the
+    hidden layers are computed, not what (the same values and gradients up to float32 rounding; tested), so it is a
+    speed option of this process and not part of the run's saved configuration; evaluation keeps flax's layers."""
+    if pallas_layers not in PALLAS_LAYERS:
+        raise ValueError(f'unknown --pallas-layers {pallas_layers!r}; choose one of {tuple(PALLAS_LAYERS)}')
+    if pallas_layers != 'off' and jax.default_backend() != 'gpu':
+        raise ValueError(f'--pallas-layers {pallas_layers} compiles Pallas kernels for an NVIDIA GPU and JAX runs on '
+                         f'{jax.default_backend()!r} here; leave it off')
+    return agent_config.replace(**PALLAS_LAYERS[pallas_layers])
 
 
 def resolve_eval_overlap(overlap: str, cfg: RunConfig) -> bool:
@@ -84,15 +98,17 @@ def resolve_eval_overlap(overlap: str, cfg: RunConfig) -> bool:
 
 
 def train(cfg: RunConfig, run_dir: str, resume: bool = False, data=None, progress: bool = True,
-          eval_overlap: str = 'auto') -> dict:
+          eval_overlap: str = 'auto', pallas_layers: str = 'off') -> dict:
     """Train all members of `cfg`; returns the summary (also written to run_dir/train_results.json).
 
     The checkpoint of an evaluation step is saved before it is evaluated. With `eval_overlap` on
     (resolve_eval_overlap), the evaluation runs in a thread while training goes on; its rows are written when it
     ends (at the latest before the next checkpoint and at the end). Results are those of evaluation in turn: same
     parameters, starts and keys. A resumed run whose latest checkpoint has no evaluation rows (stopped while it
-    was evaluated) evaluates it first."""
+    was evaluated) evaluates it first. `pallas_layers` (training_agent_config) is a speed option of the training
+    chunk."""
     overlap = resolve_eval_overlap(eval_overlap, cfg)
+    train_agent_config = training_agent_config(cfg.agent, pallas_layers)
     resume_step = check_run_dir(cfg, run_dir, resume)
     os.makedirs(run_dir, exist_ok=True)
     if data is None:
@@ -114,7 +130,8 @@ def train(cfg: RunConfig, run_dir: str, resume: bool = False, data=None, progres
         logs.truncate_after(eval_log, step)
     successes = _successes_by_step(logs.read_rows(eval_log), cfg.agent.flow_steps, len(members))
 
-    chunk = make_train_chunk(agent, compiler_options=gpu_chunk_compiler_options())
+    chunk = make_train_chunk(build_agent(train_agent_config, agent.obs_dim, agent.action_dim),
+                             compiler_options=gpu_chunk_compiler_options())
     backend = None
     env_ids = [cfg.task_id.with_task(m['task']).env_id for m in members]
     member_seeds = [m['seed'] for m in members]
@@ -122,7 +139,7 @@ def train(cfg: RunConfig, run_dir: str, resume: bool = False, data=None, progres
     bar = tqdm(total=cfg.steps, initial=step, unit='step', dynamic_ncols=True, disable=not progress, file=sys.stderr)
     executor = ThreadPoolExecutor(1, thread_name_prefix='vgfm-eval') if overlap else None
     pending = None  # (step, future) of the evaluation running beside training
-    timing = _Timing(len(members))
+    timing = _Timing(len(members), pallas_layers)
 
     def run_eval(at_step, actor_params):
         seeds = episode_seeds(member_seeds, cfg.eval_episodes, eval_round=at_step)
@@ -223,8 +240,9 @@ class _Timing:
     length also compiles it, so it is kept apart from the throughput), building the evaluation backend, waits for
     evaluations, checkpoint saves; the rest (dataset loading, initialisation) is in wall_s only."""
 
-    def __init__(self, num_members: int):
+    def __init__(self, num_members: int, pallas_layers: str = 'off'):
         self.num_members = num_members
+        self.pallas_layers = pallas_layers
         self.t0 = time.perf_counter()
         self.seen_lengths: set[int] = set()
         # eval_beside_s: the evaluations' own time in the thread beside training (the overlap saved that less the waits)
@@ -250,7 +268,8 @@ class _Timing:
     def summary(self) -> dict:
         train_s = self.totals['train_chunks_s']
         rate = self.num_members * self.timed_steps / train_s if train_s > 0 else None
-        return {'device': jax.devices()[0].device_kind, 'members': self.num_members, 'wall_s': time.perf_counter() - self.t0,
+        return {'device': jax.devices()[0].device_kind, 'members': self.num_members, 'pallas_layers': self.pallas_layers,
+                'wall_s': time.perf_counter() - self.t0,
                 **self.totals, 'timed_steps': self.timed_steps, 'seed_steps_per_s': rate}
 
 
@@ -320,7 +339,8 @@ def summarize(members: list[dict], successes: dict[int, np.ndarray]) -> dict:
 
 def format_timing(timing: dict) -> str:
     rate = f"{timing['seed_steps_per_s']:,.0f} seed-steps/s" if timing.get('seed_steps_per_s') else 'no chunk timed'
-    return (f"training: {rate} ({timing['members']} members, {timing['device']}); {timing['wall_s']:.0f} s in all: "
+    pallas = f", Pallas layers: {timing['pallas_layers']}" if timing.get('pallas_layers', 'off') != 'off' else ''
+    return (f"training: {rate} ({timing['members']} members, {timing['device']}{pallas}); {timing['wall_s']:.0f} s in all: "
             f"chunks {timing['train_chunks_s']:.0f} s, first chunks (compilation) {timing['compile_chunks_s']:.0f} s, "
             f"building the evaluation backend {timing['eval_setup_s']:.0f} s, waiting for evaluations "
             f"{timing['eval_wait_s']:.0f} s" + (f" (of {timing['eval_beside_s']:.0f} s they ran beside training)"
