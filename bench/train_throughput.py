@@ -122,11 +122,14 @@ def add_pallas_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument('--pallas-tiles', type=int, nargs=3, metavar=('ROWS', 'K', 'WARPS'), help='VGFMConfig.pallas_tiles')
     p.add_argument('--pallas-xla-gemm', action='store_true', help="VGFMConfig.pallas_xla_gemm: XLA's GEMMs, Pallas "
                    'epilogues')
+    p.add_argument('--pallas-critic-only', action='store_true', help="VGFMConfig.pallas_actor false: the actor keeps "
+                   "XLA's layers")
 
 
 def pallas_fields(args) -> dict:
     """The VGFMConfig fields add_pallas_arguments' flags set."""
     return {'pallas_layers': args.pallas_layers, 'pallas_xla_gemm': args.pallas_xla_gemm,
+            'pallas_actor': not args.pallas_critic_only,
             **({'pallas_tiles': tuple(args.pallas_tiles)} if args.pallas_tiles else {})}
 
 

@@ -26,10 +26,15 @@ declare -A XF=([default]="" [train-default]=""
 # Variants of the step itself (bench/step_floor.py flags, with train.py's options): the hidden layers as Pallas
 # kernels (vgfm_mjx/agents/pallas_layers.py; rows per program, K step, warps). Every program reads its matrix's whole
 # weight, so 64 rows per program read the weights half as often from L2 as 32 (docs/benchmarks.md, session 55); on
-# an H200 every tiling was slower than train-default (session 56). pallas-epi: XLA's GEMMs, Pallas epilogues.
+# an H200 every tiling was slower than train-default (session 56). pallas-epi: XLA's GEMMs, Pallas epilogues
+# (1.13x at 40 seeds there); -critic: the actor's layers left to XLA (11.58 GB offline at 40 seeds against 11.92);
+# -64, -16: 64 or 16 rows per program (11.89 and 11.97 GB offline).
 declare -A XA=([pallas]="--pallas-layers" [pallas-16]="--pallas-layers --pallas-tiles 16 32 4"
                [pallas-64]="--pallas-layers --pallas-tiles 64 32 8" [pallas-w8]="--pallas-layers --pallas-tiles 32 32 8"
-               [pallas-w4]="--pallas-layers --pallas-tiles 32 32 4" [pallas-epi]="--pallas-layers --pallas-xla-gemm")
+               [pallas-w4]="--pallas-layers --pallas-tiles 32 32 4" [pallas-epi]="--pallas-layers --pallas-xla-gemm"
+               [pallas-epi-critic]="--pallas-layers --pallas-xla-gemm --pallas-critic-only"
+               [pallas-epi-64]="--pallas-layers --pallas-xla-gemm --pallas-tiles 64 32 16"
+               [pallas-epi-16]="--pallas-layers --pallas-xla-gemm --pallas-tiles 16 32 8")
 XF[train-default]="--xla_gpu_dump_autotune_results_to=$OUT/autotune_train-default.txt"
 for v in ${VARIANTS:-train-default pallas-epi pallas triton-only autotune-0}; do
   opt=--train-defaults; [ $v = default ] && opt=

@@ -182,3 +182,8 @@ def test_pallas_layers_give_flax_values_and_gradients(agent, state, xla_gemm):
         VGFM(agent.config.replace(pallas_layers=True, compute_dtype='bfloat16'), OBS, ACT)
     with pytest.raises(ValueError, match='pallas_layers'):
         VGFM(agent.config.replace(pallas_xla_gemm=True), OBS, ACT)
+    critic_only = VGFM(pallas.config.replace(pallas_actor=False), OBS, ACT)
+    assert 'pallas_call' not in str(jax.make_jaxpr(critic_only.predict)(state.actor_params, batch.observations,
+                                                                        batch.actions, t))
+    assert 'pallas_call' in str(jax.make_jaxpr(critic_only.q_values)(state.critic_params, batch.observations,
+                                                                     batch.actions))

@@ -50,10 +50,12 @@ class VGFMConfig:
     # The hidden layers as Pallas kernels that keep GEMM, bias, GELU and LayerNorm on chip (agents/pallas_layers.py;
     # float32; a speed option under test; the fused critic pass keeps XLA's layers for its online critic).
     # Tiles: (rows, K step, warps) per kernel. pallas_xla_gemm keeps XLA's GEMMs (cuBLAS) and leaves Pallas only
-    # the epilogues (bias, GELU, LayerNorm; the K step is then unused).
+    # the epilogues (bias, GELU, LayerNorm; the K step is then unused). pallas_actor False leaves the actor's layers
+    # (no LayerNorm, so only bias and GELU to fuse) to XLA, which can fuse them into its own GEMMs.
     pallas_layers: bool = False
     pallas_tiles: tuple[int, int, int] = (32, 32, 16)
     pallas_xla_gemm: bool = False
+    pallas_actor: bool = True
 
     def replace(self, **kwargs) -> 'VGFMConfig':
         return dataclasses.replace(self, **kwargs)
@@ -232,7 +234,7 @@ class VGFM:
     def predict(self, actor_params, obs, noisy_actions, t):
         """a_hat(s, a_t, t); t has shape batch + (1,)."""
         cfg = self.config
-        if cfg.pallas_layers:
+        if cfg.pallas_layers and cfg.pallas_actor:
             x = jnp.concatenate([obs, noisy_actions, t], axis=-1)
             return pallas_layers.mlp_apply(actor_params['MLP_0'], x, len(cfg.hidden_dims), cfg.actor_layer_norm,
                                            cfg.pallas_tiles, cfg.pallas_xla_gemm)
