@@ -256,8 +256,9 @@ def test_a_failed_evaluation_beside_training_stops_the_run(tmp_path, monkeypatch
 @pytest.mark.parametrize('xla_gemm', [False, True])
 def test_pallas_layers_train_members_as_the_flax_networks_do(xla_gemm):
     """VGFMConfig.pallas_layers inside the compiled loop (the kernels vmapped over members, in Pallas's interpreter
-    here; with xla_gemm only the epilogues): after a few updates of two members, the same parameters as the flax networks, up to float32 rounding.
-    Adam's first updates hardly depend on the gradients' scale, so that is checked in test_agent.py."""
+    here; with xla_gemm only the epilogues): after a few updates of two members, the same parameters as the flax
+    networks, up to float32 rounding. Adam's first updates hardly depend on the gradients' scale, so that is checked
+    in test_agent.py."""
     data = DeviceData.from_offline(_data())
     members = [dict(member=0, seed=0, alpha=1.0, task=1), dict(member=1, seed=4, alpha=10.0, task=2)]
     finals = []
