@@ -121,3 +121,11 @@ def test_pallas_layers_need_a_gpu(capsys, tmp_path, monkeypatch):
     assert runner.training_agent_config(VGFMConfig(), 'epilogues') == VGFMConfig(pallas_layers=True, pallas_xla_gemm=True)
     assert runner.training_agent_config(VGFMConfig(), 'fused') == VGFMConfig(pallas_layers=True)
     assert runner.training_agent_config(VGFMConfig(), 'off') == VGFMConfig()
+    bf16 = VGFMConfig(compute_dtype='bfloat16')
+    with pytest.raises(ValueError, match='computes in float32'):
+        runner.training_agent_config(bf16, 'epilogues')
+    assert runner.resolve_pallas_layers('auto', VGFMConfig()) == 'epilogues'
+    assert runner.resolve_pallas_layers('auto', bf16) == 'off'
+    assert runner.resolve_pallas_layers('fused', bf16) == 'fused'
+    monkeypatch.setattr(runner.jax, 'default_backend', lambda: 'cpu')
+    assert runner.resolve_pallas_layers('auto', VGFMConfig()) == 'off'

@@ -72,15 +72,27 @@ PALLAS_LAYERS = {'off': {}, 'epilogues': {'pallas_layers': True, 'pallas_xla_gem
                  'fused': {'pallas_layers': True}}
 
 
+def resolve_pallas_layers(pallas_layers: str, agent_config) -> str:
+    """'auto' -> 'epilogues' where the chunk compiles for a GPU in float32 (the kernels' only target and dtype;
+    faster there, docs/benchmarks.md), else 'off'; other modes unchanged, checked by training_agent_config."""
+    if pallas_layers != 'auto':
+        return pallas_layers
+    return 'epilogues' if jax.default_backend() == 'gpu' and agent_config.compute_dtype == 'float32' else 'off'
+
+
 def training_agent_config(agent_config, pallas_layers: str):
-    """The agent config the training chunk compiles: `pallas_layers` (agents/pallas_layers.py) changes how the
-    hidden layers are computed, not what (the same values and gradients up to float32 rounding; tested), so it is a
-    speed option of this process and not part of the run's saved configuration; evaluation keeps flax's layers."""
+    """The agent config the training chunk compiles: `pallas_layers` (agents/pallas_layers.py; resolved, not 'auto')
+    changes how the hidden layers are computed, not what (the same values and gradients up to float32 rounding;
+    tested), so it is a speed option of this process and not part of the run's saved configuration; evaluation
+    keeps flax's layers."""
     if pallas_layers not in PALLAS_LAYERS:
-        raise ValueError(f'unknown --pallas-layers {pallas_layers!r}; choose one of {tuple(PALLAS_LAYERS)}')
+        raise ValueError(f'unknown --pallas-layers {pallas_layers!r}; choose one of {tuple(PALLAS_LAYERS) + ("auto",)}')
     if pallas_layers != 'off' and jax.default_backend() != 'gpu':
         raise ValueError(f'--pallas-layers {pallas_layers} compiles Pallas kernels for an NVIDIA GPU and JAX runs on '
-                         f'{jax.default_backend()!r} here; leave it off')
+                         f'{jax.default_backend()!r} here; leave it off (or auto)')
+    if pallas_layers != 'off' and agent_config.compute_dtype != 'float32':
+        raise ValueError(f'--pallas-layers {pallas_layers} computes in float32 and --compute-dtype is '
+                         f'{agent_config.compute_dtype}; leave it off (or auto) or train in float32')
     return agent_config.replace(**PALLAS_LAYERS[pallas_layers])
 
 
@@ -108,6 +120,7 @@ def train(cfg: RunConfig, run_dir: str, resume: bool = False, data=None, progres
     was evaluated) evaluates it first. `pallas_layers` (training_agent_config) is a speed option of the training
     chunk."""
     overlap = resolve_eval_overlap(eval_overlap, cfg)
+    pallas_layers = resolve_pallas_layers(pallas_layers, cfg.agent)
     train_agent_config = training_agent_config(cfg.agent, pallas_layers)
     resume_step = check_run_dir(cfg, run_dir, resume)
     os.makedirs(run_dir, exist_ok=True)
