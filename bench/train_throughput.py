@@ -165,18 +165,21 @@ def main() -> int:
     device = jax.devices()[0]
     print(f'device: {device.device_kind} ({jax.default_backend()}), jax {jax.__version__}', flush=True)
     rows = []
+
+    def record(row):  # each row as it is measured, so a process stopped at a time limit keeps what it had
+        rows.append(row)
+        print(json.dumps(row), flush=True)
+        if args.json:
+            with open(args.json, 'a') as f:
+                f.write(json.dumps({'device': device.device_kind, 'jax': jax.__version__,
+                                    'xla_flags': os.environ.get('XLA_FLAGS', ''), **row}) + '\n')
+
     options = gpu_chunk_compiler_options() if args.train_defaults else None
     for i, s in enumerate(args.seeds):
-        rows.append(bench_compiled(agent, data, s, args.chunk, args.repeats, args.profile if i == 0 else None, args.unroll,
-                                   options))
-        print(json.dumps(rows[-1]), flush=True)
+        record(bench_compiled(agent, data, s, args.chunk, args.repeats, args.profile if i == 0 else None, args.unroll,
+                              options))
     if args.reference_steps:
-        rows.append(bench_reference_loop(agent, data, args.reference_steps))
-        print(json.dumps(rows[-1]), flush=True)
-    if args.json:
-        with open(args.json, 'a') as f:
-            for r in rows:
-                f.write(json.dumps({'device': device.device_kind, 'jax': jax.__version__, 'xla_flags': os.environ.get('XLA_FLAGS', ''), **r}) + '\n')
+        record(bench_reference_loop(agent, data, args.reference_steps))
     ref = next((r for r in rows if r['mode'] == 'reference-loop'), None)
     one = next((r for r in rows if r['mode'] == 'compiled' and r['seeds'] == 1), None)
     print(f'\nvariant {VARIANT}, unroll {args.unroll}, XLA_FLAGS={os.environ.get("XLA_FLAGS", "")!r}, '

@@ -187,3 +187,19 @@ def test_pallas_layers_give_flax_values_and_gradients(agent, state, xla_gemm):
                                                                         batch.actions, t))
     assert 'pallas_call' in str(jax.make_jaxpr(critic_only.q_values)(state.critic_params, batch.observations,
                                                                      batch.actions))
+
+
+@pytest.mark.parametrize('xla_gemm', [False, True])
+def test_pallas_layers_leave_widths_off_powers_of_two_to_xla(xla_gemm):
+    """Pallas's Triton lowering takes only power-of-two blocks (a 300-wide layer fails to compile for a GPU), so a
+    layer of another width runs as plain XLA ops beside the Pallas layers, with the same values."""
+    flax_agent = VGFM(VGFMConfig(hidden_dims=(24, 32)), OBS, ACT)
+    pallas = VGFM(flax_agent.config.replace(pallas_layers=True, pallas_tiles=(16, 16, 4), pallas_xla_gemm=xla_gemm),
+                  OBS, ACT)
+    state = flax_agent.init(jax.random.PRNGKey(3), alpha=2.0, task=0)
+    batch = _batch(jax.random.PRNGKey(4))
+    jaxpr = str(jax.make_jaxpr(pallas.q_values)(state.critic_params, batch.observations, batch.actions))
+    assert jaxpr.count('pallas_call') == 1  # the 32-wide layer only
+    np.testing.assert_allclose(pallas.q_values(state.critic_params, batch.observations, batch.actions),
+                               flax_agent.q_values(state.critic_params, batch.observations, batch.actions),
+                               rtol=1e-5, atol=1e-6)

@@ -15,7 +15,8 @@ only what XLA leaves to separate elementwise and reduction kernels.
 Values follow flax's nn.Dense, nn.gelu (tanh form) and nn.LayerNorm (epsilon 1e-6, fast variance) op for op; the
 matrix product runs at TF32 as XLA's float32 default does on a GPU, so results equal flax's to rounding
 (tests/test_agent.py). float32 only. Off a GPU the kernels run in Pallas's interpreter (tests). The output layer
-(1 or 5 wide) and calls whose row count is not a multiple of the row tile use plain XLA ops.
+(1 or 5 wide), layers whose width is not a power of two and calls whose row count is not a multiple of the row tile
+use plain XLA ops.
 """
 
 from __future__ import annotations
@@ -185,18 +186,23 @@ def _hidden_layer_bwd(layer_norm, tiles, xla_gemm, residuals, dy):
 hidden_layer.defvjp(_hidden_layer_fwd, _hidden_layer_bwd)
 
 
+def _power_of_two(n: int) -> bool:
+    return n > 0 and n & (n - 1) == 0
+
+
 def mlp_apply(params, x, depth: int, layer_norm: bool, tiles: tuple[int, int, int], xla_gemm: bool = False):
     """vgfm.MLP(..., dtype='float32').apply({'params': params}, x), its hidden layers through hidden_layer where
-    x is 2-d with rows a multiple of the row tile. For the fused kernel an input width that is not a multiple of
-    the K tile (the input layer's observation and action) is padded with zero columns, and the kernel with zero
-    rows."""
+    x is 2-d with rows a multiple of the row tile and the layer's width a power of two (Pallas's Triton lowering
+    takes only power-of-two blocks; other layers are plain XLA ops). For the fused kernel the input is padded with
+    zero columns, and the kernel with zero rows, to a power of two at least the K tile."""
     block_m, block_k, _ = tiles
     for i in range(depth):
         dense = params[f'Dense_{i}']
         ln = params[f'LayerNorm_{i}'] if layer_norm else {'scale': jnp.ones_like(dense['bias']),
                                                           'bias': jnp.zeros_like(dense['bias'])}
-        if x.ndim == 2 and x.shape[0] % block_m == 0:
-            pad = 0 if xla_gemm else -x.shape[1] % block_k
+        if x.ndim == 2 and x.shape[0] % block_m == 0 and _power_of_two(dense['kernel'].shape[1]):
+            k = x.shape[1]
+            pad = 0 if xla_gemm else max(block_k, 1 << (k - 1).bit_length()) - k
             x_in, kernel = jnp.pad(x, ((0, 0), (0, pad))), jnp.pad(dense['kernel'], ((0, pad), (0, 0)))
             x = hidden_layer(x_in, kernel, dense['bias'], ln['scale'], ln['bias'], layer_norm, tiles, xla_gemm)
         else:
