@@ -57,10 +57,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help='network activations/matmuls (default float32; bfloat16 is faster on GPUs, see docs/benchmarks.md)')
     p.add_argument('--fused-critic-pass', type=parse_bool,
                    help='one online-critic pass for the critic loss and L_Q, same gradients (default false; docs/benchmarks.md)')
-    p.add_argument('--pallas-layers', choices=('auto', 'off', 'epilogues', 'fused'), default='off',
+    p.add_argument('--pallas-layers', choices=('auto', 'off', 'epilogues', 'fused'), default='auto',
                    help="GPU speed option: hidden layers' bias, GELU and LayerNorm as Pallas kernels beside XLA's GEMMs "
                         "(epilogues; 1.13x at 40 seeds on an H200) or fused with them (fused, slower); same values "
-                        "to rounding; auto: epilogues on a GPU in float32, else off; default off (docs/benchmarks.md)")
+                        "to rounding; default auto: epilogues on a GPU in float32, else off (docs/benchmarks.md)")
     p.add_argument('--dataset-dir', help='where OGBench dataset files are (default ~/.ogbench/data)')
     p.add_argument('--generate-missing', action='store_true', help='generate a missing dataset with OGBench oracles')
     p.add_argument('--run-dir', help='output folder (default runs/<env>-<time>)')

@@ -150,7 +150,8 @@ def main() -> int:
     p.add_argument('--prng', default=None, help="jax_default_prng_impl (e.g. rbg)")
     p.add_argument('--profile', help='write a perfetto trace of the first --seeds value here')
     p.add_argument('--train-defaults', action='store_true',
-                   help="compile the chunk with train.py's XLA options (training.gpu_chunk_compiler_options)")
+                   help="compile the chunk with train.py's XLA options (training.gpu_chunk_compiler_options); train.py's "
+                        "GPU float32 default also has --pallas-layers --pallas-xla-gemm (its --pallas-layers auto)")
     p.add_argument('--json', help='append the rows here (JSON lines)')
     args = p.parse_args()
 

@@ -42,6 +42,7 @@ def test_train_smoke_writes_logs_checkpoints_and_summary(smoke_run):
     # six chunks of 50 steps: the first compiles, the other five give the throughput of the 2 members
     timing = summary['timing']
     assert timing['members'] == 2 and timing['timed_steps'] == 250
+    assert timing['pallas_layers'] == 'off'  # the default, auto, on a CPU
     assert timing['seed_steps_per_s'] == pytest.approx(2 * 250 / timing['train_chunks_s'])
     parts = ('train_chunks_s', 'compile_chunks_s', 'eval_setup_s', 'eval_wait_s', 'checkpoint_s')
     assert timing['wall_s'] >= sum(timing[k] for k in parts)
@@ -114,9 +115,11 @@ def test_pallas_layers_need_a_gpu(capsys, tmp_path, monkeypatch):
     run_dir = tmp_path / 'run'
     code, err = _main(['--run-dir', str(run_dir), '--pallas-layers', 'epilogues', '--steps', '10'], capsys)
     assert code == 2 and 'NVIDIA GPU' in err and 'leave it off' in err and not run_dir.exists()
+    import train
     from vgfm_mjx import runner
     from vgfm_mjx.agents.vgfm import VGFMConfig
 
+    assert train.build_parser().parse_args([]).pallas_layers == 'auto'
     monkeypatch.setattr(runner.jax, 'default_backend', lambda: 'gpu')
     assert runner.training_agent_config(VGFMConfig(), 'epilogues') == VGFMConfig(pallas_layers=True, pallas_xla_gemm=True)
     assert runner.training_agent_config(VGFMConfig(), 'fused') == VGFMConfig(pallas_layers=True)

@@ -110,15 +110,15 @@ def resolve_eval_overlap(overlap: str, cfg: RunConfig) -> bool:
 
 
 def train(cfg: RunConfig, run_dir: str, resume: bool = False, data=None, progress: bool = True,
-          eval_overlap: str = 'auto', pallas_layers: str = 'off') -> dict:
+          eval_overlap: str = 'auto', pallas_layers: str = 'auto') -> dict:
     """Train all members of `cfg`; returns the summary (also written to run_dir/train_results.json).
 
     The checkpoint of an evaluation step is saved before it is evaluated. With `eval_overlap` on
     (resolve_eval_overlap), the evaluation runs in a thread while training goes on; its rows are written when it
     ends (at the latest before the next checkpoint and at the end). Results are those of evaluation in turn: same
     parameters, starts and keys. A resumed run whose latest checkpoint has no evaluation rows (stopped while it
-    was evaluated) evaluates it first. `pallas_layers` (training_agent_config) is a speed option of the training
-    chunk."""
+    was evaluated) evaluates it first. `pallas_layers` (resolve_pallas_layers, training_agent_config) is a speed
+    option of the training chunk."""
     overlap = resolve_eval_overlap(eval_overlap, cfg)
     pallas_layers = resolve_pallas_layers(pallas_layers, cfg.agent)
     train_agent_config = training_agent_config(cfg.agent, pallas_layers)
