@@ -102,6 +102,8 @@ def main() -> int:
     p.add_argument('--set', action='append', default=[], help='VGFMConfig field FIELD=VALUE')
     p.add_argument('--autotune-results', help='autotuning results written on the device, loaded for this compile')
     p.add_argument('--dataset-size', type=int, default=1_000_000)
+    p.add_argument('--obs-dim', type=int, default=28, help='observation width (28: cube-single; humanoidmaze 69)')
+    p.add_argument('--action-dim', type=int, default=5, help='action width (5: cube-single; humanoidmaze 21)')
     p.add_argument('--hlo-dir', help="write each program's optimized HLO text here")
     p.add_argument('--json', help='append one row per seed count here (JSON lines)')
     p.add_argument('--label', default='', help='a name for this variant in the rows')
@@ -116,7 +118,7 @@ def main() -> int:
     overrides = _pairs(args.set, '--set')
     if unknown := sorted(set(overrides) - fields):
         raise SystemExit(f'unknown VGFMConfig field(s) {unknown}; known: {sorted(fields)}')
-    agent = VGFM(VGFMConfig(**overrides), obs_dim=28, action_dim=5)
+    agent = VGFM(VGFMConfig(**overrides), obs_dim=args.obs_dim, action_dim=args.action_dim)
     print(f'jax {jax.__version__}, target {args.target}, options {options}, config overrides {overrides}', flush=True)
     if args.hlo_dir:
         os.makedirs(args.hlo_dir, exist_ok=True)
