@@ -90,10 +90,7 @@ def training_agent_config(agent_config, pallas_layers: str):
     if pallas_layers != 'off' and jax.default_backend() != 'gpu':
         raise ValueError(f'--pallas-layers {pallas_layers} compiles Pallas kernels for an NVIDIA GPU and JAX runs on '
                          f'{jax.default_backend()!r} here; leave it off (or auto)')
-    if pallas_layers != 'off' and agent_config.compute_dtype != 'float32':
-        raise ValueError(f'--pallas-layers {pallas_layers} computes in float32 and --compute-dtype is '
-                         f'{agent_config.compute_dtype}; leave it off (or auto) or train in float32')
-    return agent_config.replace(**PALLAS_LAYERS[pallas_layers])
+    return agent_config.replace(**PALLAS_LAYERS[pallas_layers]).check()  # before anything is written
 
 
 def resolve_eval_overlap(overlap: str, cfg: RunConfig) -> bool:

@@ -60,6 +60,16 @@ class VGFMConfig:
     def replace(self, **kwargs) -> 'VGFMConfig':
         return dataclasses.replace(self, **kwargs)
 
+    def check(self) -> 'VGFMConfig':
+        """This config, or a ValueError that says which fields conflict and how to fix them."""
+        if self.compute_dtype not in ('float32', 'bfloat16'):
+            raise ValueError(f"compute_dtype must be 'float32' or 'bfloat16', got {self.compute_dtype!r}")
+        if self.pallas_layers and self.compute_dtype != 'float32':
+            raise ValueError('pallas_layers computes in float32: set compute_dtype to float32 or pallas_layers off')
+        if self.pallas_xla_gemm and not self.pallas_layers:
+            raise ValueError('pallas_xla_gemm is a mode of pallas_layers: set pallas_layers too')
+        return self
+
 
 _default_init = nn.initializers.variance_scaling(1.0, 'fan_avg', 'uniform')
 
@@ -197,15 +207,9 @@ class VGFM:
     """Networks and pure functions of the VGFM algorithm for fixed shapes and a static config."""
 
     def __init__(self, config: VGFMConfig, obs_dim: int, action_dim: int):
-        self.config = config
+        self.config = config.check()
         self.obs_dim = obs_dim
         self.action_dim = action_dim
-        if config.compute_dtype not in ('float32', 'bfloat16'):
-            raise ValueError(f"compute_dtype must be 'float32' or 'bfloat16', got {config.compute_dtype!r}")
-        if config.pallas_layers and config.compute_dtype != 'float32':
-            raise ValueError('pallas_layers computes in float32: set compute_dtype to float32 or pallas_layers off')
-        if config.pallas_xla_gemm and not config.pallas_layers:
-            raise ValueError('pallas_xla_gemm is a mode of pallas_layers: set pallas_layers too')
         self.actor = XPredActor(config.hidden_dims, action_dim, config.actor_layer_norm, config.compute_dtype)
         self.critic = QEnsemble(config.hidden_dims, config.num_critics, config.critic_layer_norm, config.compute_dtype)
         self.actor_tx = optax.adam(config.lr)
