@@ -15,11 +15,18 @@ declare -A XA=([train-default]="" [pallas-epi]="--pallas-layers --pallas-xla-gem
                [pallas-epi-critic]="--pallas-layers --pallas-xla-gemm --pallas-critic-only"
                [pallas-epi-64]="--pallas-layers --pallas-xla-gemm --pallas-tiles 64 32 16"
                [pallas-epi-16]="--pallas-layers --pallas-xla-gemm --pallas-tiles 16 32 8"
+               [pallas-epi-lt]="--pallas-layers --pallas-xla-gemm"
+               [pallas-epi-critic-lt]="--pallas-layers --pallas-xla-gemm --pallas-critic-only"
                [bf16]="--compute-dtype bfloat16")
+# XLA_FLAGS per variant. The -lt variants hand every GEMM to cuBLAS(Lt), whose epilogue then takes the actor's bias
+# and GELU (no LayerNorm to fuse there); compiled offline for an H100 (bench/gpu_aot.py, 40 seeds) the critic-only
+# one moves 11.92 GB per step, against 12.22 with the actor's Pallas epilogues on cuBLAS GEMMs.
+LT="--xla_gpu_enable_cublaslt=true --xla_gpu_enable_triton_gemm=false"
+declare -A XF=([pallas-epi-lt]="$LT" [pallas-epi-critic-lt]="$LT")
 ref=${REF_STEPS:-2000}
 for v in ${VARIANTS:-train-default pallas-epi}; do
-  echo "== $v: ${XA[$v]}"
-  BENCH_VARIANT=$v timeout ${VARIANT_S:-240} python bench/train_throughput.py --json $J --train-defaults ${XA[$v]} \
+  echo "== $v: ${XA[$v]} ${XF[$v]:-}"
+  XLA_FLAGS="${XLA_FLAGS:-} ${XF[$v]:-}" BENCH_VARIANT=$v timeout ${VARIANT_S:-240} python bench/train_throughput.py --json $J --train-defaults ${XA[$v]} \
     --seeds ${SEEDS:-1 8 40} --repeats ${REPEATS:-3} --chunk ${CHUNK:-1000} --reference-steps $ref ${EXTRA:-} 2>&1 \
     | grep -v Warn | tail -6
   ref=0  # the reference loop runs once, in the first variant's process
