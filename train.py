@@ -61,6 +61,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="GPU speed option: hidden layers' bias, GELU and LayerNorm as Pallas kernels beside XLA's GEMMs "
                         "(epilogues; 1.13x at 40 seeds on an H200) or fused with them (fused, slower); same values "
                         "to rounding; default auto: epilogues on a GPU in float32, else off (docs/benchmarks.md)")
+    p.add_argument('--devices', type=int,
+                   help='local devices (GPUs) to split the members over, each training its own (default: as many as '
+                        'divide the members evenly; CUDA_VISIBLE_DEVICES picks which)')
     p.add_argument('--dataset-dir', help='where OGBench dataset files are (default ~/.ogbench/data)')
     p.add_argument('--generate-missing', action='store_true', help='generate a missing dataset with OGBench oracles')
     p.add_argument('--run-dir', help='output folder (default runs/<env>-<time>)')
@@ -155,7 +158,7 @@ def main(argv=None) -> int:
         print(f'VGFM on {cfg.env_id}: {len(members)} members (seeds {list(cfg.seeds)} x alpha {list(cfg.alphas)} x '
               f'tasks {list(cfg.tasks)}), {cfg.steps} steps, run dir {run_dir}', file=sys.stderr)
         summary = train(cfg, run_dir, resume=args.resume, progress=not args.no_progress,
-                        eval_overlap=args.eval_overlap, pallas_layers=args.pallas_layers)
+                        eval_overlap=args.eval_overlap, pallas_layers=args.pallas_layers, devices=args.devices)
     except (ValueError, RunDirError, ConfigMismatchError, CheckpointError, DatasetMissingError, TrainingDivergedError,
             PhysicsOverflowError) as e:
         return fail(e)

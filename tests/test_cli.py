@@ -132,3 +132,9 @@ def test_pallas_layers_need_a_gpu(capsys, tmp_path, monkeypatch):
     assert runner.resolve_pallas_layers('fused', bf16) == 'fused'
     monkeypatch.setattr(runner.jax, 'default_backend', lambda: 'cpu')
     assert runner.resolve_pallas_layers('auto', VGFMConfig()) == 'off'
+
+
+def test_devices_beyond_what_jax_sees(capsys, tmp_path):
+    run_dir = tmp_path / 'run'
+    code, err = _main(['--run-dir', str(run_dir), '--devices', '2', '--steps', '10'], capsys)
+    assert code == 2 and 'sees 1 cpu device' in err and 'choose 1 to 1' in err and not run_dir.exists()

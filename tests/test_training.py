@@ -270,3 +270,53 @@ def test_pallas_layers_train_members_as_the_flax_networks_do(xla_gemm):
                     _leaves(flax_state.actor_params) + _leaves(flax_state.critic_params)):
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
     assert not np.allclose(_leaves(pallas_state.critic_params)[-1][0], _leaves(pallas_state.critic_params)[-1][1])
+
+
+_TWO_DEVICES = r'''
+import dataclasses, sys
+import jax, numpy as np
+sys.path.insert(0, sys.argv[1])
+from tests.test_training import SMALL, _data, _leaves
+from vgfm_mjx.checkpointing import Checkpointer
+from vgfm_mjx.runner import train
+from vgfm_mjx.training import RunConfig, build_agent, init_members
+
+assert len(jax.local_devices()) == 2, jax.local_devices()
+out, data = sys.argv[2], _data()
+cfg = RunConfig(env_id='cube-single-play-singletask-task1-v0', seeds=(0, 1), alphas=(3.0,), tasks=(1, 2),
+                steps=30, eval_interval=15, eval_episodes=0, log_interval=5, agent=SMALL)
+split = train(cfg, out + '/split', data=data, progress=False)  # devices: as many as divide the 4 members
+one = train(cfg, out + '/one', data=data, progress=False, devices=1)
+train(dataclasses.replace(cfg, steps=15), out + '/part', data=data, progress=False)
+train(cfg, out + '/part', resume=True, data=data, progress=False)
+abstract = jax.eval_shape(lambda: init_members(build_agent(SMALL, 6, 2), cfg.members(), cfg.tasks))
+states = {name: Checkpointer(f'{out}/{name}', create=False).restore(30, abstract) for name in ('split', 'one', 'part')}
+for a, b, c in zip(_leaves(states['split']), _leaves(states['one']), _leaves(states['part'])):
+    np.testing.assert_allclose(a, b, rtol=2e-5, atol=2e-6)  # batched shapes differ: equal to rounding
+    np.testing.assert_array_equal(a, c)  # resumed on the same devices: exact
+assert not np.allclose(_leaves(states['split'].actor_params)[0][0], _leaves(states['split'].actor_params)[0][3])
+print('devices', split['timing']['devices'], one['timing']['devices'])
+'''
+
+
+def test_members_split_over_two_devices_train_as_on_one(tmp_path):
+    """Two host devices (a fresh process: jax fixes its device count at start): the members split over both train to
+    the parameters one device gives (to rounding), and a run resumed on both equals the uninterrupted one exactly."""
+    import subprocess
+    import sys
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    env = dict(os.environ, XLA_FLAGS=os.environ.get('XLA_FLAGS', '') + ' --xla_force_host_platform_device_count=2',
+               JAX_PLATFORMS='cpu')
+    done = subprocess.run([sys.executable, '-c', _TWO_DEVICES, root, str(tmp_path)], env=env, capture_output=True,
+                          text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert 'devices 2 1' in done.stdout
+
+
+def test_devices_that_do_not_fit_are_a_clear_error():
+    from vgfm_mjx.training import member_mesh
+
+    assert member_mesh(3) is None  # one CPU device here: nothing to split
+    with pytest.raises(ValueError, match='sees 1 cpu device'):
+        member_mesh(4, devices=2)

@@ -26,8 +26,11 @@ from vgfm_mjx.training import (
     gpu_chunk_compiler_options,
     init_members,
     make_train_chunk,
+    member_mesh,
     ogbench_score,
+    replicate,
     save_json_atomic,
+    shard_members,
 )
 
 
@@ -107,7 +110,7 @@ def resolve_eval_overlap(overlap: str, cfg: RunConfig) -> bool:
 
 
 def train(cfg: RunConfig, run_dir: str, resume: bool = False, data=None, progress: bool = True,
-          eval_overlap: str = 'auto', pallas_layers: str = 'auto') -> dict:
+          eval_overlap: str = 'auto', pallas_layers: str = 'auto', devices: int | None = None) -> dict:
     """Train all members of `cfg`; returns the summary (also written to run_dir/train_results.json).
 
     The checkpoint of an evaluation step is saved before it is evaluated. With `eval_overlap` on
@@ -115,10 +118,13 @@ def train(cfg: RunConfig, run_dir: str, resume: bool = False, data=None, progres
     ends (at the latest before the next checkpoint and at the end). Results are those of evaluation in turn: same
     parameters, starts and keys. A resumed run whose latest checkpoint has no evaluation rows (stopped while it
     was evaluated) evaluates it first. `pallas_layers` (resolve_pallas_layers, training_agent_config) is a speed
-    option of the training chunk."""
+    option of the training chunk. `devices` (training.member_mesh; None: as many as divide the members evenly)
+    splits the members over local devices: the same parameters as one device up to float rounding (the batched
+    shapes differ); a resumed run is exact when it uses the device count of the run it continues."""
     overlap = resolve_eval_overlap(eval_overlap, cfg)
     pallas_layers = resolve_pallas_layers(pallas_layers, cfg.agent)
     train_agent_config = training_agent_config(cfg.agent, pallas_layers)
+    mesh = member_mesh(len(cfg.members()), devices)
     resume_step = check_run_dir(cfg, run_dir, resume)
     os.makedirs(run_dir, exist_ok=True)
     if data is None:
@@ -128,8 +134,8 @@ def train(cfg: RunConfig, run_dir: str, resume: bool = False, data=None, progres
     save_json_atomic(os.path.join(run_dir, CONFIG_FILE), cfg.to_json())
     members = cfg.members()
     agent = build_agent(cfg.agent, data.observations.shape[1], data.actions.shape[1])
-    device_data = DeviceData.from_offline(data)
-    states = init_members(agent, members, cfg.tasks)
+    device_data = replicate(DeviceData.from_offline(data), mesh)
+    states = shard_members(init_members(agent, members, cfg.tasks), mesh)
     ckpt = Checkpointer(run_dir)
     train_log, eval_log = os.path.join(run_dir, logs.TRAIN_LOG), os.path.join(run_dir, logs.EVAL_LOG)
     step = 0
@@ -141,7 +147,7 @@ def train(cfg: RunConfig, run_dir: str, resume: bool = False, data=None, progres
     successes = _successes_by_step(logs.read_rows(eval_log), cfg.agent.flow_steps, len(members))
 
     chunk = make_train_chunk(build_agent(train_agent_config, agent.obs_dim, agent.action_dim),
-                             compiler_options=gpu_chunk_compiler_options())
+                             compiler_options=gpu_chunk_compiler_options(), mesh=mesh)
     backend = None
     env_ids = [cfg.task_id.with_task(m['task']).env_id for m in members]
     member_seeds = [m['seed'] for m in members]
@@ -149,7 +155,15 @@ def train(cfg: RunConfig, run_dir: str, resume: bool = False, data=None, progres
     bar = tqdm(total=cfg.steps, initial=step, unit='step', dynamic_ncols=True, disable=not progress, file=sys.stderr)
     executor = ThreadPoolExecutor(1, thread_name_prefix='vgfm-eval') if overlap else None
     pending = None  # (step, future) of the evaluation running beside training
-    timing = _Timing(len(members), pallas_layers)
+    timing = _Timing(len(members), pallas_layers, 1 if mesh is None else mesh.size)
+
+    def eval_params(actor_params):
+        """The actor parameters evaluation reads: on one device (gathered there, a copy, where the members are
+        split over several), and a copy where evaluation overlaps training, whose next chunk donates (and so frees)
+        the state's buffers on an accelerator."""
+        if mesh is not None:
+            return jax.device_put(actor_params, jax.local_devices()[0])
+        return jax.tree_util.tree_map(jnp.copy, actor_params) if overlap else actor_params
 
     def run_eval(at_step, actor_params):
         seeds = episode_seeds(member_seeds, cfg.eval_episodes, eval_round=at_step)
@@ -188,7 +202,7 @@ def train(cfg: RunConfig, run_dir: str, resume: bool = False, data=None, progres
             bar.set_description('')
             if resume_step is not None and resume_step not in successes:
                 bar.set_description(f'evaluating {resume_step}')  # stopped while this checkpoint was evaluated
-                log_eval(resume_step, run_eval(resume_step, states.actor_params))
+                log_eval(resume_step, run_eval(resume_step, eval_params(states.actor_params)))
         for n, do_eval in chunk_plan(step, cfg.steps, cfg.log_interval, cfg.eval_interval):
             with timing.chunk(n):
                 states, metrics = chunk(states, device_data, n)
@@ -214,14 +228,12 @@ def train(cfg: RunConfig, run_dir: str, resume: bool = False, data=None, progres
             if cfg.eval_episodes == 0:
                 continue
             if overlap:
-                # a copy: on an accelerator the next chunk donates (and so frees) the state's buffers
-                params = jax.tree_util.tree_map(jnp.copy, states.actor_params)
-                pending = (step, executor.submit(_timed, run_eval, step, params))
+                pending = (step, executor.submit(_timed, run_eval, step, eval_params(states.actor_params)))
                 bar.set_description(f'evaluating {step} beside training')
             else:
                 bar.set_description('evaluating')
                 with timing.add('eval_wait_s'):
-                    res = run_eval(step, states.actor_params)
+                    res = run_eval(step, eval_params(states.actor_params))
                 log_eval(step, res)
                 bar.set_description('')
                 bar.set_postfix(_postfix(metrics, successes), refresh=True)
@@ -250,9 +262,10 @@ class _Timing:
     length also compiles it, so it is kept apart from the throughput), building the evaluation backend, waits for
     evaluations, checkpoint saves; the rest (dataset loading, initialisation) is in wall_s only."""
 
-    def __init__(self, num_members: int, pallas_layers: str = 'off'):
+    def __init__(self, num_members: int, pallas_layers: str = 'off', devices: int = 1):
         self.num_members = num_members
         self.pallas_layers = pallas_layers
+        self.devices = devices
         self.t0 = time.perf_counter()
         self.seen_lengths: set[int] = set()
         # eval_beside_s: the evaluations' own time in the thread beside training (the overlap saved that less the waits)
@@ -278,7 +291,8 @@ class _Timing:
     def summary(self) -> dict:
         train_s = self.totals['train_chunks_s']
         rate = self.num_members * self.timed_steps / train_s if train_s > 0 else None
-        return {'device': jax.devices()[0].device_kind, 'members': self.num_members, 'pallas_layers': self.pallas_layers,
+        return {'device': jax.devices()[0].device_kind, 'devices': self.devices, 'members': self.num_members,
+                'pallas_layers': self.pallas_layers,
                 'wall_s': time.perf_counter() - self.t0,
                 **self.totals, 'timed_steps': self.timed_steps, 'seed_steps_per_s': rate}
 
@@ -350,7 +364,9 @@ def summarize(members: list[dict], successes: dict[int, np.ndarray]) -> dict:
 def format_timing(timing: dict) -> str:
     rate = f"{timing['seed_steps_per_s']:,.0f} seed-steps/s" if timing.get('seed_steps_per_s') else 'no chunk timed'
     pallas = f", Pallas layers: {timing['pallas_layers']}" if timing.get('pallas_layers', 'off') != 'off' else ''
-    return (f"training: {rate} ({timing['members']} members, {timing['device']}{pallas}); {timing['wall_s']:.0f} s in all: "
+    devices = f" x {timing['devices']}" if timing.get('devices', 1) > 1 else ''
+    return (f"training: {rate} ({timing['members']} members, {timing['device']}{devices}{pallas}); "
+            f"{timing['wall_s']:.0f} s in all: "
             f"chunks {timing['train_chunks_s']:.0f} s, first chunks (compilation) {timing['compile_chunks_s']:.0f} s, "
             f"building the evaluation backend {timing['eval_setup_s']:.0f} s, waiting for evaluations "
             f"{timing['eval_wait_s']:.0f} s" + (f" (of {timing['eval_beside_s']:.0f} s they ran beside training)"

@@ -16,6 +16,7 @@ import flax.struct
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from vgfm_mjx.agents.vgfm import VGFM, Batch, VGFMConfig
 from vgfm_mjx.presets import TaskId, parse_env_id
@@ -148,11 +149,43 @@ def gpu_chunk_compiler_options(backend: str | None = None) -> dict:
     return {SCHEDULING_FLAG: 'CONCURRENT'}
 
 
-def make_train_chunk(agent: VGFM, unroll: int = 1, compiler_options: dict | None = None):
+MEMBER_AXIS = 'members'
+
+
+def member_mesh(num_members: int, devices: int | None = None) -> Mesh | None:
+    """A 1-d mesh of local devices that splits the member axis, or None where one device trains them all.
+
+    Members are independent, so each device trains its own slice with no communication. `devices` None: the most
+    local devices of jax's default backend that divide the members evenly (1 on a CPU unless the host platform is
+    told to show more). Limit them with CUDA_VISIBLE_DEVICES or `devices`."""
+    available = jax.local_devices()
+    if devices is None:
+        devices = max(d for d in range(1, len(available) + 1) if num_members % d == 0)
+    elif not 1 <= devices <= len(available):
+        raise ValueError(f'--devices {devices}: this process sees {len(available)} {jax.default_backend()} '
+                         f'device(s); choose 1 to {len(available)}')
+    elif num_members % devices:
+        raise ValueError(f'--devices {devices} does not divide the {num_members} members evenly (seeds x alphas x '
+                         f'tasks); choose a divisor of {num_members}')
+    return None if devices == 1 else Mesh(np.array(available[:devices]), (MEMBER_AXIS,))
+
+
+def shard_members(tree, mesh: Mesh | None):
+    """`tree` with its leading (member) axis split over `mesh`; unchanged without a mesh."""
+    return tree if mesh is None else jax.device_put(tree, NamedSharding(mesh, PartitionSpec(MEMBER_AXIS)))
+
+
+def replicate(tree, mesh: Mesh | None):
+    """`tree` copied whole to every device of `mesh` (the dataset); unchanged without a mesh."""
+    return tree if mesh is None else jax.device_put(tree, NamedSharding(mesh, PartitionSpec()))
+
+
+def make_train_chunk(agent: VGFM, unroll: int = 1, compiler_options: dict | None = None, mesh: Mesh | None = None):
     """jit: (states, data, num_steps) -> (states, per-member metrics averaged over the chunk).
 
     `unroll` > 1 unrolls that many steps per loop iteration (a speed knob; results are unchanged).
-    `compiler_options`: XLA options of this jit alone (e.g. gpu_chunk_compiler_options())."""
+    `compiler_options`: XLA options of this jit alone (e.g. gpu_chunk_compiler_options()). `mesh` (member_mesh):
+    each device runs the chunk on its own members (shard_map; states from shard_members, data from replicate)."""
     batch_size = agent.config.batch_size
 
     def member_step(data, state):
@@ -167,6 +200,14 @@ def make_train_chunk(agent: VGFM, unroll: int = 1, compiler_options: dict | None
 
         states, infos = jax.lax.scan(body, states, None, length=num_steps, unroll=min(unroll, num_steps))
         return states, jax.tree.map(lambda x: x.mean(axis=0), infos)
+
+    if mesh is not None:
+        local_chunk = chunk
+
+        def chunk(states, data, num_steps):  # noqa: F811 (the per-device chunk above, mapped over the mesh)
+            members, whole = PartitionSpec(MEMBER_AXIS), PartitionSpec()
+            return jax.shard_map(functools.partial(local_chunk, num_steps=num_steps), mesh=mesh,
+                                 in_specs=(members, whole), out_specs=members)(states, data)
 
     donate = () if jax.default_backend() == 'cpu' else (0,)  # CPU cannot donate; avoid its warning
     return jax.jit(chunk, static_argnums=2, donate_argnums=donate, compiler_options=compiler_options or None)
