@@ -312,6 +312,13 @@ def test_members_split_over_two_devices_train_as_on_one(tmp_path):
                           text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-3000:]
     assert 'devices 2 1' in done.stdout
+    # this process has one device: a checkpoint saved from two restores here (eval.py on another machine)
+    cfg = RunConfig(seeds=(0, 1), tasks=(1, 2), agent=SMALL)
+    abstract = jax.eval_shape(lambda: init_members(build_agent(SMALL, 6, 2), cfg.members(), cfg.tasks))
+    split = Checkpointer(str(tmp_path / 'split'), create=False).restore(30, abstract)
+    one = Checkpointer(str(tmp_path / 'one'), create=False).restore(30, abstract)
+    for a, b in zip(_leaves(split), _leaves(one)):
+        np.testing.assert_allclose(a, b, rtol=2e-5, atol=2e-6)
 
 
 def test_devices_that_do_not_fit_are_a_clear_error():

@@ -12,6 +12,14 @@ class CheckpointError(RuntimeError):
     pass
 
 
+def _restore_target(leaf) -> jax.ShapeDtypeStruct:
+    target = ocp.utils.to_shape_dtype_struct(leaf)
+    if getattr(target, 'sharding', None) is None:  # Orbax would otherwise ask for the saved topology's devices
+        target = jax.ShapeDtypeStruct(target.shape, target.dtype,
+                                      sharding=jax.sharding.SingleDeviceSharding(jax.local_devices()[0]))
+    return target
+
+
 class Checkpointer:
     """One checkpoint per evaluation step under `run_dir/checkpoints/<step>/{state,run}`."""
 
@@ -41,8 +49,10 @@ class Checkpointer:
         return self.manager.restore(step, args=ocp.args.Composite(run=ocp.args.JsonRestore()))['run']
 
     def restore(self, step: int, abstract_states):
-        """Restore into the structure/shapes of `abstract_states`; a mismatch is a clear CheckpointError."""
-        target = jax.tree.map(ocp.utils.to_shape_dtype_struct, abstract_states)
+        """Restore into the structure/shapes of `abstract_states` (and their shardings; leaves without one go to the
+        first local device, so a checkpoint saved with the members split over several devices restores on one);
+        a mismatch is a clear CheckpointError."""
+        target = jax.tree.map(_restore_target, abstract_states)
         try:
             restored = self.manager.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(target)))
         except (ValueError, KeyError, TypeError) as e:
