@@ -301,7 +301,8 @@ print('devices', split['timing']['devices'], one['timing']['devices'])
 
 def test_members_split_over_two_devices_train_as_on_one(tmp_path):
     """Two host devices (a fresh process: jax fixes its device count at start): the members split over both train to
-    the parameters one device gives (to rounding), and a run resumed on both equals the uninterrupted one exactly."""
+    the parameters one device gives (to rounding), a run resumed on both equals the uninterrupted one exactly, and
+    their checkpoints restore in this one-device process."""
     import subprocess
     import sys
 
