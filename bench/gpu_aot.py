@@ -9,7 +9,7 @@ Needs jax's CUDA plugin, which the project's CPU install lacks: a venv of its ow
 
   python3.12 -m venv /tmp/aot && /tmp/aot/bin/pip install jax==0.11.2 jaxlib==0.11.2 jax-cuda13-plugin==0.11.2 \\
       jax-cuda13-pjrt==0.11.2 flax optax orbax-checkpoint tqdm && /tmp/aot/bin/pip install --no-deps -e .
-  /tmp/aot/bin/python bench/gpu_aot.py --seeds 8 40 [--target h100|h200] [--option NAME=VALUE ...]
+  /tmp/aot/bin/python bench/gpu_aot.py --seeds 8 40 [--target h100|h200] [--devices N] [--option NAME=VALUE ...]
       [--set FIELD=VALUE ...] [--autotune-results FILE] [--hlo-dir DIR] [--json FILE] [--label NAME]
 
 --option adds an XLA option to the training chunk's jit (as training.gpu_chunk_compiler_options does); an option
@@ -41,24 +41,24 @@ import jax  # noqa: E402
 
 from bench.trace_summary import bytes_by, hlo_kernels, print_scope_bytes  # noqa: E402
 from vgfm_mjx.agents.vgfm import VGFM, VGFMConfig  # noqa: E402
-from vgfm_mjx.training import DeviceData, gpu_chunk_compiler_options, init_members, make_train_chunk  # noqa: E402
+from vgfm_mjx.training import (MEMBER_AXIS, DeviceData, gpu_chunk_compiler_options, init_members,  # noqa: E402
+                               make_train_chunk)
 
 TARGETS = os.path.join(os.path.dirname(os.path.abspath(__file__)), 'gpu_targets')
 
 
-def gpu_sharding(target: str):
-    """A single-device sharding on a described (absent) GPU."""
+def gpu_mesh(target: str, devices: int = 1):
+    """A 1-d mesh (axis MEMBER_AXIS) of `devices` described (absent) GPUs of one host."""
     from jax.experimental import topologies
     with open(os.path.join(TARGETS, f'{target}.txtpb')) as f:
         config = f.read()
     try:
         topology = topologies.get_topology_desc(platform='cuda', topology_name='', target_config=config,
-                                                topology='1x1x1')
+                                                topology=f'1x1x{devices}')
     except NotImplementedError as e:
         raise SystemExit(f'{e}: this jax has no CUDA plugin. Install jax-cuda13-plugin and jax-cuda13-pjrt of the '
                          f'same version as jax ({jax.__version__}); see this script\'s docstring.') from None
-    mesh = topologies.make_mesh(topology, (1,), ('x',))
-    return jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
+    return topologies.make_mesh(topology, (devices,), (MEMBER_AXIS,))
 
 
 def _value(text: str):
@@ -78,9 +78,10 @@ def _pairs(items: list[str], what: str) -> dict:
     return out
 
 
-def step_program(agent: VGFM, seeds: int, dataset_size: int, sharding, options: dict):
+def step_program(agent: VGFM, seeds: int, dataset_size: int, mesh, options: dict):
     """The one-step training chunk of `seeds` members (bench/step_floor.py's counted program), compiled for the
-    described GPU. Inputs are shapes only: nothing is allocated."""
+    described GPUs: on more than one, the members split over them as train.py --devices splits them (the program
+    is then one device's). Inputs are shapes only: nothing is allocated."""
     members = [dict(member=i, seed=i, alpha=500.0, task=1) for i in range(seeds)]
     states = jax.eval_shape(lambda: init_members(agent, members, (1,)))
     n, obs_dim, act_dim = dataset_size, agent.obs_dim, agent.action_dim
@@ -88,9 +89,17 @@ def step_program(agent: VGFM, seeds: int, dataset_size: int, sharding, options: 
                       rewards=(1, n), masks=(1, n))
     data = jax.tree.map(lambda shape: jax.ShapeDtypeStruct(shape, 'float32'), data,
                         is_leaf=lambda x: isinstance(x, tuple))
-    placed = jax.tree.map(lambda v: jax.ShapeDtypeStruct(v.shape, v.dtype, sharding=sharding), (states, data))
-    with jax.sharding.use_abstract_mesh(sharding.mesh.abstract_mesh):  # Pallas kernels lower for this GPU
-        return make_train_chunk(agent, compiler_options=options).lower(*placed, 1).compile()
+    split = mesh.size > 1
+    P = jax.sharding.PartitionSpec
+
+    def place(tree, spec):
+        return jax.tree.map(lambda v: jax.ShapeDtypeStruct(v.shape, v.dtype, sharding=jax.sharding.NamedSharding(mesh, spec)),
+                            tree)
+
+    placed = place(states, P(MEMBER_AXIS) if split else P()), place(data, P())
+    with jax.sharding.use_abstract_mesh(mesh.abstract_mesh):  # Pallas kernels lower for this GPU
+        chunk = make_train_chunk(agent, compiler_options=options, mesh=mesh if split else None)
+        return chunk.lower(*placed, 1).compile()
 
 
 def main() -> int:
@@ -104,12 +113,16 @@ def main() -> int:
     p.add_argument('--dataset-size', type=int, default=1_000_000)
     p.add_argument('--obs-dim', type=int, default=28, help='observation width (28: cube-single; humanoidmaze 69)')
     p.add_argument('--action-dim', type=int, default=5, help='action width (5: cube-single; humanoidmaze 21)')
+    p.add_argument('--devices', type=int, default=1,
+                   help="GPUs of one host the members are split over (train.py --devices); the bytes are one device's")
     p.add_argument('--hlo-dir', help="write each program's optimized HLO text here")
     p.add_argument('--json', help='append one row per seed count here (JSON lines)')
     p.add_argument('--label', default='', help='a name for this variant in the rows')
     args = p.parse_args()
 
-    sharding = gpu_sharding(args.target)
+    mesh = gpu_mesh(args.target, args.devices)
+    if any(seeds % args.devices for seeds in args.seeds):
+        raise SystemExit(f'--devices {args.devices} must divide every --seeds value')
     options = {} if args.no_train_defaults else gpu_chunk_compiler_options('gpu')
     options.update(_pairs(args.option, '--option'))
     if args.autotune_results:
@@ -127,7 +140,7 @@ def main() -> int:
     for seeds in args.seeds:
         t0 = time.perf_counter()
         try:
-            compiled = step_program(agent, seeds, args.dataset_size, sharding, options)
+            compiled = step_program(agent, seeds, args.dataset_size, mesh, options)
         except jax.errors.JaxRuntimeError as e:
             raise SystemExit(f'XLA refused the compile: {e}') from None
         text = compiled.as_text()
@@ -139,7 +152,7 @@ def main() -> int:
         if args.hlo_dir:
             with open(os.path.join(args.hlo_dir, f'step_{args.label or "aot"}_{seeds}.txt'), 'w') as f:
                 f.write(text)
-        rows.append({'label': args.label, 'target': args.target, 'jax': jax.__version__, 'seeds': seeds,
+        rows.append({'label': args.label, 'target': args.target, 'jax': jax.__version__, 'seeds': seeds, 'devices': args.devices,
                      'options': options, 'config': overrides, 'kernels': len(kernels),
                      'bytes': sum(v['bytes'] for v in kernels.values()), 'bytes_by_scope': dict(bytes_by(kernels, 'scope')),
                      'bytes_by_kind': dict(bytes_by(kernels, 'kind'))})
@@ -147,10 +160,11 @@ def main() -> int:
         with open(args.json, 'a') as f:
             for r in rows:
                 f.write(json.dumps(r) + '\n')
-    print(f'\n{"label":<16}{"seeds":>6}{"kernels":>9}{"GB (HLO estimate)":>19}{"GB per member":>15}')
+    print(f'\n{"label":<16}{"seeds":>6}{"kernels":>9}{"GB (HLO estimate)":>19}{"GB per member":>15}'
+          + (f'   (one of {args.devices} devices)' if args.devices > 1 else ''))
     for r in rows:
         print(f"{r['label'] or '-':<16}{r['seeds']:>6}{r['kernels']:>9}{r['bytes'] / 1e9:>19.3f}"
-              f"{r['bytes'] / 1e9 / r['seeds']:>15.3f}")
+              f"{r['bytes'] / 1e9 / (r['seeds'] // r['devices']):>15.3f}")  # one device's bytes over its members
     return 0
 
 

@@ -295,14 +295,22 @@ for a, b, c in zip(_leaves(states['split']), _leaves(states['one']), _leaves(sta
     np.testing.assert_allclose(a, b, rtol=2e-5, atol=2e-6)  # batched shapes differ: equal to rounding
     np.testing.assert_array_equal(a, c)  # resumed on the same devices: exact
 assert not np.allclose(_leaves(states['split'].actor_params)[0][0], _leaves(states['split'].actor_params)[0][3])
+# the Pallas layers (train.py's GPU default; Pallas's interpreter here) inside the per-device chunks
+from vgfm_mjx.training import DeviceData, make_train_chunk, member_mesh, replicate, shard_members
+pallas = build_agent(SMALL.replace(pallas_layers=True, pallas_xla_gemm=True), 6, 2)
+start, device_data, mesh = init_members(pallas, cfg.members(), cfg.tasks), DeviceData.from_offline(data), member_mesh(4)
+split_p, _ = make_train_chunk(pallas, mesh=mesh)(shard_members(start, mesh), replicate(device_data, mesh), 3)
+one_p, _ = make_train_chunk(pallas)(start, device_data, 3)
+for a, b in zip(_leaves(split_p), _leaves(one_p)):
+    np.testing.assert_allclose(a, b, rtol=2e-5, atol=2e-6)
 print('devices', split['timing']['devices'], one['timing']['devices'])
 '''
 
 
 def test_members_split_over_two_devices_train_as_on_one(tmp_path):
     """Two host devices (a fresh process: jax fixes its device count at start): the members split over both train to
-    the parameters one device gives (to rounding), a run resumed on both equals the uninterrupted one exactly, and
-    their checkpoints restore in this one-device process."""
+    the parameters one device gives (to rounding), a run resumed on both equals the uninterrupted one exactly, their
+    checkpoints restore in this one-device process, and the Pallas layers run inside the per-device chunks."""
     import subprocess
     import sys
 

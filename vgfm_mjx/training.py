@@ -205,9 +205,11 @@ def make_train_chunk(agent: VGFM, unroll: int = 1, compiler_options: dict | None
         local_chunk = chunk
 
         def chunk(states, data, num_steps):  # noqa: F811 (the per-device chunk above, mapped over the mesh)
+            # check_vma off: the Pallas kernels' output shapes carry no varying-axes type, which the check requires
+            # (found compiling for two H100s offline); the members' chunks share nothing, so there is nothing to check
             members, whole = PartitionSpec(MEMBER_AXIS), PartitionSpec()
             return jax.shard_map(functools.partial(local_chunk, num_steps=num_steps), mesh=mesh,
-                                 in_specs=(members, whole), out_specs=members)(states, data)
+                                 in_specs=(members, whole), out_specs=members, check_vma=False)(states, data)
 
     donate = () if jax.default_backend() == 'cpu' else (0,)  # CPU cannot donate; avoid its warning
     return jax.jit(chunk, static_argnums=2, donate_argnums=donate, compiler_options=compiler_options or None)
