@@ -124,7 +124,8 @@ def train(cfg: RunConfig, run_dir: str, resume: bool = False, data=None, progres
     overlap = resolve_eval_overlap(eval_overlap, cfg)
     pallas_layers = resolve_pallas_layers(pallas_layers, cfg.agent)
     train_agent_config = training_agent_config(cfg.agent, pallas_layers)
-    mesh = member_mesh(len(cfg.members()), devices)
+    members = cfg.members()
+    mesh = member_mesh(len(members), devices)
     resume_step = check_run_dir(cfg, run_dir, resume)
     os.makedirs(run_dir, exist_ok=True)
     if data is None:
@@ -132,7 +133,6 @@ def train(cfg: RunConfig, run_dir: str, resume: bool = False, data=None, progres
 
         data = load_offline_dataset(cfg.task_id, cfg.tasks, cfg.dataset_dir)
     save_json_atomic(os.path.join(run_dir, CONFIG_FILE), cfg.to_json())
-    members = cfg.members()
     agent = build_agent(cfg.agent, data.observations.shape[1], data.actions.shape[1])
     device_data = replicate(DeviceData.from_offline(data), mesh)
     states = shard_members(init_members(agent, members, cfg.tasks), mesh)

@@ -201,18 +201,16 @@ def make_train_chunk(agent: VGFM, unroll: int = 1, compiler_options: dict | None
         states, infos = jax.lax.scan(body, states, None, length=num_steps, unroll=min(unroll, num_steps))
         return states, jax.tree.map(lambda x: x.mean(axis=0), infos)
 
-    if mesh is not None:
-        local_chunk = chunk
-
-        def chunk(states, data, num_steps):  # noqa: F811 (the per-device chunk above, mapped over the mesh)
-            # check_vma off: the Pallas kernels' output shapes carry no varying-axes type, which the check requires
-            # (found compiling for two H100s offline); the members' chunks share nothing, so there is nothing to check
-            members, whole = PartitionSpec(MEMBER_AXIS), PartitionSpec()
-            return jax.shard_map(functools.partial(local_chunk, num_steps=num_steps), mesh=mesh,
-                                 in_specs=(members, whole), out_specs=members, check_vma=False)(states, data)
+    def split_chunk(states, data, num_steps):  # `chunk` on each device's own members
+        # check_vma off: the Pallas kernels' output shapes carry no varying-axes type, which the check requires
+        # (found compiling for two H100s offline); the members' chunks share nothing, so there is nothing to check
+        members, whole = PartitionSpec(MEMBER_AXIS), PartitionSpec()
+        return jax.shard_map(functools.partial(chunk, num_steps=num_steps), mesh=mesh,
+                             in_specs=(members, whole), out_specs=members, check_vma=False)(states, data)
 
     donate = () if jax.default_backend() == 'cpu' else (0,)  # CPU cannot donate; avoid its warning
-    return jax.jit(chunk, static_argnums=2, donate_argnums=donate, compiler_options=compiler_options or None)
+    return jax.jit(chunk if mesh is None else split_chunk, static_argnums=2, donate_argnums=donate,
+                   compiler_options=compiler_options or None)
 
 
 def chunk_plan(start: int, steps: int, log_interval: int, eval_interval: int) -> list[tuple[int, bool]]:
