@@ -6,7 +6,8 @@
 # (--train-defaults) in its own process; `train-default` is the baseline of the same call. One device call,
 # nothing carried. VARIANTS picks a subset, SEEDS the seed counts, REF_STEPS the reference loop's steps (0: none),
 # REPEATS and CHUNK the timed chunks, EXTRA more train_throughput.py flags (a quick local try: "--hidden 64
-# --dataset-size 5000"). A variant killed at VARIANT_S seconds leaves the rows it had printed.
+# --dataset-size 5000"). A variant killed at VARIANT_S seconds leaves the rows it had printed. pallas-epi-fused adds
+# the fused critic pass (VGFMConfig.fused_critic_pass; its online critic keeps XLA's layers).
 set -u
 export PYTHONUNBUFFERED=1
 J=$OUT/train_throughput7.jsonl
@@ -17,6 +18,7 @@ declare -A XA=([train-default]="" [pallas-epi]="--pallas-layers --pallas-xla-gem
                [pallas-epi-16]="--pallas-layers --pallas-xla-gemm --pallas-tiles 16 32 8"
                [pallas-epi-lt]="--pallas-layers --pallas-xla-gemm"
                [pallas-epi-critic-lt]="--pallas-layers --pallas-xla-gemm --pallas-critic-only"
+               [pallas-epi-fused]="--pallas-layers --pallas-xla-gemm --fused-critic-pass"
                [bf16]="--compute-dtype bfloat16")
 # XLA_FLAGS per variant. The -lt variants hand every GEMM to cuBLAS(Lt), whose epilogue then takes the actor's bias
 # and GELU (no LayerNorm to fuse there); compiled offline for an H100 (bench/gpu_aot.py, 40 seeds) the critic-only
@@ -24,9 +26,12 @@ declare -A XA=([train-default]="" [pallas-epi]="--pallas-layers --pallas-xla-gem
 LT="--xla_gpu_enable_cublaslt=true --xla_gpu_enable_triton_gemm=false"
 declare -A XF=([pallas-epi-lt]="$LT" [pallas-epi-critic-lt]="$LT")
 ref=${REF_STEPS:-2000}
+base_flags=${XLA_FLAGS:-}
 for v in ${VARIANTS:-train-default pallas-epi}; do
   echo "== $v: ${XA[$v]} ${XF[$v]:-}"
-  XLA_FLAGS="${XLA_FLAGS:-} ${XF[$v]:-}" BENCH_VARIANT=$v timeout ${VARIANT_S:-240} python bench/train_throughput.py --json $J --train-defaults ${XA[$v]} \
+  flags=$(echo $base_flags ${XF[$v]:-})  # XLA reads a value not starting with -- (even " ") as a file name
+  if [ -n "$flags" ]; then export XLA_FLAGS="$flags"; else unset XLA_FLAGS; fi
+  BENCH_VARIANT=$v timeout ${VARIANT_S:-240} python bench/train_throughput.py --json $J --train-defaults ${XA[$v]} \
     --seeds ${SEEDS:-1 8 40} --repeats ${REPEATS:-3} --chunk ${CHUNK:-1000} --reference-steps $ref ${EXTRA:-} 2>&1 \
     | grep -v Warn | tail -6
   ref=0  # the reference loop runs once, in the first variant's process
