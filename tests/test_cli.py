@@ -47,6 +47,8 @@ def test_train_smoke_writes_logs_checkpoints_and_summary(smoke_run):
     parts = ('train_chunks_s', 'compile_chunks_s', 'eval_setup_s', 'eval_wait_s', 'checkpoint_s')
     assert timing['wall_s'] >= sum(timing[k] for k in parts)
     assert timing['eval_wait_s'] > 0 and 'seed-steps/s' in proc.stdout
+    with open(os.path.join(run_dir, 'learning_curves.png'), 'rb') as f:  # drawn by train.py after each evaluation
+        assert f.read(8) == b'\x89PNG\r\n\x1a\n'
 
 
 def test_eval_sweep_over_flow_steps(smoke_run):

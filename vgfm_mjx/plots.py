@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+
 import matplotlib
 
 matplotlib.use('Agg')
@@ -57,6 +59,17 @@ def plot_learning_curves(train_rows, eval_rows, path: str, title: str) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
+
+
+def plot_run_learning_curves(run_dir: str, path: str, title: str) -> None:
+    """plot_learning_curves from a run directory's logs so far. The PNG is written beside `path` and then
+    renamed onto it, so a viewer of a run in progress never reads half a file."""
+    from vgfm_mjx import logs
+
+    partial = path[:-len('.png')] + '.partial.png' if path.endswith('.png') else path + '.partial.png'
+    plot_learning_curves(logs.read_rows(os.path.join(run_dir, logs.TRAIN_LOG)),
+                         logs.read_rows(os.path.join(run_dir, logs.EVAL_LOG)), partial, title)
+    os.replace(partial, path)
 
 
 def success_vs_flow_steps_figure(rows, title: str):

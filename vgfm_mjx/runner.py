@@ -40,6 +40,7 @@ class RunDirError(RuntimeError):
 
 CONFIG_FILE = 'config.json'
 RESULTS_FILE = 'train_results.json'
+LEARNING_CURVES_FILE = 'learning_curves.png'  # redrawn after every evaluation (eval.py draws its own copy)
 
 
 def check_run_dir(cfg: RunConfig, run_dir: str, resume: bool) -> int | None:
@@ -154,6 +155,7 @@ def train(cfg: RunConfig, run_dir: str, resume: bool = False, data=None, progres
     meta = {'config': cfg.to_json(), 'members': members, 'obs_dim': agent.obs_dim, 'action_dim': agent.action_dim}
     bar = tqdm(total=cfg.steps, initial=step, unit='step', dynamic_ncols=True, disable=not progress, file=sys.stderr)
     executor = ThreadPoolExecutor(1, thread_name_prefix='vgfm-eval') if overlap else None
+    plotter = ThreadPoolExecutor(1, thread_name_prefix='vgfm-plot') if overlap else None
     pending = None  # (step, future) of the evaluation running beside training
     timing = _Timing(len(members), pallas_layers, 1 if mesh is None else mesh.size)
 
@@ -181,6 +183,18 @@ def train(cfg: RunConfig, run_dir: str, resume: bool = False, data=None, progres
                               if 'physics_overflow' in res else 0})
             for i, m in enumerate(members)
         ])
+        if plotter is not None:  # beside training like the evaluations, in a thread of its own (they wait for no figure)
+            plotter.submit(draw_learning_curves, at_step)
+        else:
+            draw_learning_curves(at_step)
+
+    def draw_learning_curves(at_step):
+        try:  # a figure that cannot be drawn is no reason to stop training; its logs are all there
+            from vgfm_mjx.plots import plot_run_learning_curves  # here: importing it selects matplotlib's Agg
+
+            plot_run_learning_curves(run_dir, os.path.join(run_dir, LEARNING_CURVES_FILE), cfg.env_id)
+        except Exception as e:
+            print(f'warning: {LEARNING_CURVES_FILE} was not drawn at step {at_step}: {e!r}', file=sys.stderr)
 
     def finish_pending():
         nonlocal pending
@@ -246,8 +260,9 @@ def train(cfg: RunConfig, run_dir: str, resume: bool = False, data=None, progres
                 finish_pending()
             except Exception as e:  # the error that stopped training is the one to report
                 print(f'the evaluation of step {at_step} failed too: {e!r}', file=sys.stderr)
-        if executor is not None:
-            executor.shutdown(wait=True)
+        for pool in (executor, plotter):
+            if pool is not None:
+                pool.shutdown(wait=True)
         bar.close()
         if backend is not None:
             backend.close()

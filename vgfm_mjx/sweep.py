@@ -8,7 +8,6 @@ import time
 import jax
 import numpy as np
 
-from vgfm_mjx import logs
 from vgfm_mjx.checkpointing import CheckpointError, Checkpointer
 from vgfm_mjx.evaluation import episode_seeds, evaluate, make_backend
 from vgfm_mjx.training import RunConfig, build_agent, init_members, save_json_atomic
@@ -89,13 +88,11 @@ def sweep(run_dir: str, flow_steps: list[int], which: str = 'latest', episodes: 
     out_dir = out_dir or os.path.join(run_dir, 'eval', time.strftime('%Y%m%d-%H%M%S'))
     os.makedirs(out_dir, exist_ok=False)  # a new folder per sweep: earlier results are never overwritten
     save_json_atomic(os.path.join(out_dir, 'results.json'), result)
-    from vgfm_mjx.plots import plot_learning_curves, plot_success_vs_flow_steps
+    from vgfm_mjx.plots import plot_run_learning_curves, plot_success_vs_flow_steps
 
     plot_success_vs_flow_steps(score_rows, os.path.join(out_dir, 'success_vs_T.png'),
                                f'{cfg.env_id}\ncheckpoints {score_steps}, {episodes} episodes')
-    plot_learning_curves(logs.read_rows(os.path.join(run_dir, logs.TRAIN_LOG)),
-                         logs.read_rows(os.path.join(run_dir, logs.EVAL_LOG)),
-                         os.path.join(out_dir, 'learning_curves.png'), cfg.env_id)
+    plot_run_learning_curves(run_dir, os.path.join(out_dir, 'learning_curves.png'), cfg.env_id)
     result['out_dir'] = out_dir
     return result
 
