@@ -66,7 +66,7 @@ def plot_run_learning_curves(run_dir: str, path: str, title: str) -> None:
     renamed onto it, so a viewer of a run in progress never reads half a file."""
     from vgfm_mjx import logs
 
-    partial = path[:-len('.png')] + '.partial.png' if path.endswith('.png') else path + '.partial.png'
+    partial = os.path.splitext(path)[0] + '.partial.png'  # savefig picks the format by the extension
     plot_learning_curves(logs.read_rows(os.path.join(run_dir, logs.TRAIN_LOG)),
                          logs.read_rows(os.path.join(run_dir, logs.EVAL_LOG)), partial, title)
     os.replace(partial, path)
