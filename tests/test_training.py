@@ -225,7 +225,7 @@ def test_evaluation_beside_training_gives_the_results_of_evaluation_in_turn(tmp_
     rows = {k: _eval_rows(v) for k, v in runs.items()}
     assert [r[0] for r in rows['on']] == [20, 20, 40, 40]
     assert rows['on'] == rows['off']
-    for run_dir in runs.values():  # redrawn after each evaluation: in the evaluation's thread when beside training
+    for run_dir in runs.values():  # redrawn after each evaluation: in a thread of its own when beside training
         assert sorted(f for f in os.listdir(run_dir) if f.endswith('.png')) == ['learning_curves.png']  # no partial
         with open(os.path.join(run_dir, 'learning_curves.png'), 'rb') as f:
             assert f.read(8) == b'\x89PNG\r\n\x1a\n'
